@@ -241,22 +241,11 @@ def blocked_cells(occupied, delta, cell: float, max_cells: int) -> jax.Array:
 
 
 def plan_distance(free, seed, init, max_rounds: int):
-    """Wavefront from ``seed`` f32[X,Y,Z] on ``free``, Gauss-Seidel rounds started from ``init``
-    (an achievable upper bound, e.g. +inf or a valid previous field); returns
+    """Wavefront from ``seed`` f32[X,Y,Z] on ``free``, sweep rounds started from ``init`` (an
+    achievable upper bound, e.g. +inf or a valid previous field); returns
     (dist, converged, rounds)."""
     free = free | jnp.isfinite(seed)
-    d0 = jnp.where(free, jnp.minimum(seed, init), jnp.inf)
-    free_t = (jnp.transpose(free, (1, 0, 2)), jnp.transpose(free, (2, 0, 1)))
-
-    def cond(s):
-        return (~s[1]) & (s[2] < max_rounds)
-
-    def body(s):
-        d, _, k = s
-        new = grid_astar._sweep_round(d, free, free_t)
-        return new, jnp.all(new == d), k + 1
-
-    return jax.lax.while_loop(cond, body, (d0, jnp.bool_(False), jnp.int32(0)))
+    return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds)
 
 
 def los_samples(cfg: Config) -> int:

@@ -23,8 +23,15 @@ each slab relaxed from the just-updated previous slab through its 9 offset neigh
 same along Y, then along Z through the straight neighbour only. Every one of the 26 step
 directions is relaxed in some sweep, so the fixed point of a round is the exact solution
 (positive weights); a straight corridor is crossed in one sweep instead of one Jacobi iteration
-per cell. No within-slab relaxation is needed: the other axes' sweeps provide it. Rounds repeat
-in a ``lax.while_loop`` until a round changes nothing or ``max_rounds`` is hit.
+per cell. No within-slab relaxation is needed: the other axes' sweeps provide it.
+
+Convergence is tested after every round by one Jacobi relaxation of all 26 neighbours at once
+(:func:`bellman_relax`, separable: 7 shifted minima, no sequential scan): a field that it leaves
+unchanged satisfies the Bellman equations, and an upper bound made of achievable path lengths
+that satisfies them is the exact solution. This costs a fraction of the confirming no-change
+round it replaces (typical clutter converges in one round, so the confirming round used to be
+half the planner's time). Rounds repeat in a ``lax.while_loop`` until the test passes or
+``max_rounds`` is hit.
 """
 
 from __future__ import annotations
@@ -60,7 +67,7 @@ class WavefrontResult:
     dist       f32[X,Y,Z]  path length (cell units) to the nearest seed incl. its seed cost;
                            +inf for occupied and unreachable cells
     converged  bool[]      the last round changed nothing (``dist`` is the exact fixed point)
-    rounds     int32[]     sweep rounds performed (including the final no-change round)
+    rounds     int32[]     sweep rounds performed
     """
 
     dist: jax.Array
@@ -171,21 +178,45 @@ def _sweep_round(d, free, free_t):
     return jnp.transpose(dz, (1, 2, 0))
 
 
-def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResult:
-    """Multi-source wavefront: ``dist = min over seeds s of (seed_cost[s] + path length s→cell)``.
+def _shift_min(a, axis: int):
+    """min(a[i-1], a[i+1]) along ``axis`` (+inf outside the grid)."""
+    n = a.shape[axis]
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (1, 1)
+    p = jnp.pad(a, pad, constant_values=INF)
+    lo, hi = lax.slice_in_dim(p, 0, n, axis=axis), lax.slice_in_dim(p, 2, n + 2, axis=axis)
+    return jnp.minimum(lo, hi)
 
-    free       bool[X,Y,Z]
-    seed_cost  f32[X,Y,Z]   +inf where the cell is not a source; a cell with a finite seed is
-                            treated as free (so a goal inside an inflated obstacle still seeds)
-    max_rounds static cap on sweep rounds (each round = 6 directional slab sweeps; typical
-               clutter needs 3-5 rounds including the final no-change round)
 
-    Returns :class:`WavefrontResult`; ``dist`` is exact to float32 rounding when ``converged``.
+def bellman_relax(d, free, seed):
+    """One Jacobi relaxation over all 26 neighbours: ``min(d, seed, min_nbr d[nbr] + cost)`` on
+    free cells, +inf elsewhere. Separable: the neighbours with k non-zero offset components
+    (cost √k) are reached by k of the per-axis shifted minima."""
+    z1 = _shift_min(d, 2)
+    y1 = _shift_min(d, 1)
+    yz = _shift_min(z1, 1)
+    one = jnp.minimum(jnp.minimum(_shift_min(d, 0), y1), z1)
+    two = jnp.minimum(jnp.minimum(_shift_min(y1, 0), _shift_min(z1, 0)), yz)
+    three = _shift_min(yz, 0)
+    cand = jnp.minimum(jnp.minimum(one + 1.0, two + jnp.float32(SQRT2)), three + jnp.float32(SQRT3))
+    return jnp.where(free, jnp.minimum(jnp.minimum(d, seed), cand), INF)
+
+
+def sweep_to_fixed_point(free, seed, init, max_rounds: int):
+    """Slab-sweep rounds from ``min(seed, init)`` until :func:`bellman_relax` changes nothing.
+
+    free bool[X,Y,Z] (cells with a finite seed must already be free), seed f32[X,Y,Z],
+    init f32[X,Y,Z]: +inf, or any field of achievable path lengths (e.g. a previous solution
+    whose paths are all still free), which makes the result exact as well. Returns
+    (dist, converged bool[], rounds int32[]: sweep rounds run, 0 when ``init`` already was the
+    solution).
     """
-    seed = jnp.asarray(seed_cost, jnp.float32)
-    free = jnp.asarray(free, bool) | jnp.isfinite(seed)
-    d0 = jnp.where(free, seed, INF)
+    d0 = jnp.where(free, jnp.minimum(seed, init), INF)
     free_t = (jnp.transpose(free, (1, 0, 2)), jnp.transpose(free, (2, 0, 1)))
+
+    def checked(d):
+        relaxed = bellman_relax(d, free, seed)
+        return relaxed, jnp.all(relaxed == d)
 
     def cond(state):
         _, converged, rounds = state
@@ -193,10 +224,27 @@ def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResu
 
     def body(state):
         d, _, rounds = state
-        new = _sweep_round(d, free, free_t)
-        return new, jnp.all(new == d), rounds + 1
+        d, converged = checked(_sweep_round(d, free, free_t))
+        return d, converged, rounds + 1
 
-    d, converged, rounds = lax.while_loop(cond, body, (d0, jnp.bool_(False), jnp.int32(0)))
+    d, converged = checked(d0)
+    return lax.while_loop(cond, body, (d, converged, jnp.int32(0)))
+
+
+def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResult:
+    """Multi-source wavefront: ``dist = min over seeds s of (seed_cost[s] + path length s→cell)``.
+
+    free       bool[X,Y,Z]
+    seed_cost  f32[X,Y,Z]   +inf where the cell is not a source; a cell with a finite seed is
+                            treated as free (so a goal inside an inflated obstacle still seeds)
+    max_rounds static cap on sweep rounds (each round = 6 directional slab sweeps; typical
+               clutter needs 1-3 rounds)
+
+    Returns :class:`WavefrontResult`; ``dist`` is exact to float32 rounding when ``converged``.
+    """
+    seed = jnp.asarray(seed_cost, jnp.float32)
+    free = jnp.asarray(free, bool) | jnp.isfinite(seed)
+    d, converged, rounds = sweep_to_fixed_point(free, seed, jnp.full(free.shape, INF), max_rounds)
     return WavefrontResult(dist=d, converged=converged, rounds=rounds)
 
 

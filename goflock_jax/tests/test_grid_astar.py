@@ -153,7 +153,11 @@ def test_converged_flag_and_rounds():
         assert int(res.rounds) == cap
     full = _from_seeds(f, s, max_rounds=64)
     assert bool(full.converged)
-    assert 3 <= int(full.rounds) < 64
+    assert 2 <= int(full.rounds) < 64
+    # Started from its own solution, the solver runs no round at all.
+    again = ga.sweep_to_fixed_point(f, s, full.dist, 64)
+    assert bool(again[1]) and int(again[2]) == 0
+    np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(full.dist))
     # Capped result is an upper bound of the exact one and wrong somewhere.
     capped = np.asarray(_from_seeds(f, s, max_rounds=2).dist)
     exact = np.asarray(full.dist)
@@ -162,6 +166,24 @@ def test_converged_flag_and_rounds():
     # Open grid converges in few rounds.
     easy = _from_seeds(jnp.ones(free.shape, bool), s, max_rounds=64)
     assert bool(easy.converged) and int(easy.rounds) <= 3
+
+
+def test_bellman_relax_equals_numpy_26_neighbour_jacobi():
+    rng = np.random.default_rng(5)
+    shape = (7, 6, 5)
+    free = _random_free(rng, shape, 0.3)
+    d = np.where(free, rng.uniform(0, 20, shape), np.inf).astype(np.float32)
+    seed = np.where(rng.random(shape) > 0.9, rng.uniform(0, 5, shape), np.inf).astype(np.float32)
+    pad = np.pad(d, 1, constant_values=np.inf)
+    best = np.minimum(d, seed)
+    for o in itertools.product((-1, 0, 1), repeat=3):
+        if o == (0, 0, 0):
+            continue
+        sl = tuple(slice(1 + k, 1 + k + n) for k, n in zip(o, shape, strict=True))
+        best = np.minimum(best, pad[sl] + np.float32(np.sqrt(np.abs(o).sum())))
+    ref = np.where(free, best, np.inf)
+    out = np.asarray(ga.bellman_relax(jnp.asarray(d), jnp.asarray(free), jnp.asarray(seed)))
+    np.testing.assert_array_equal(out, ref)
 
 
 def test_vmap_equals_loop_and_no_recompile():
