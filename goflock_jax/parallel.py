@@ -2,8 +2,8 @@
 
 Local devices. On CPU, ``import goflock_jax`` asks XLA for one host device per core (see
 ``goflock_jax/__init__.py``); a chunk of scenarios is split over them with ``jax.shard_map``, so
-each device runs its own ``vmap(rollout)`` over its share and stops as soon as *its* scenarios
-have ended. Every scenario's computation is independent of the others', so results equal a
+each device runs ``rollout`` over its share (``sim.over_scenarios``) and stops as soon as *its*
+scenarios have ended. Every scenario's computation is independent of the others', so results equal a
 1-device run bit for bit (tested).
 
 Across processes (hosts). ``jax.distributed.initialize`` (explicit coordinator, or the
@@ -24,7 +24,7 @@ from jax.sharding import PartitionSpec as P
 
 from goflock_jax import metrics
 from goflock_jax.params import Config
-from goflock_jax.sim import rollout
+from goflock_jax.sim import over_scenarios, rollout
 
 AXIS = "scenarios"
 
@@ -54,7 +54,7 @@ def chunk_runner(cfg: Config, n_devices: int):
     (size a multiple of n_devices), sharded over the first n_devices local devices."""
 
     def run_local(params, worlds, keys):
-        traj = jax.vmap(lambda w, k: rollout(params, cfg, w, k))(worlds, keys)
+        traj = over_scenarios(cfg, lambda w, k: rollout(params, cfg, w, k), worlds, keys)
         return metrics.batch_run_metrics(cfg, traj, worlds.starts, worlds.goal), traj
 
     if n_devices == 1:

@@ -56,6 +56,11 @@ class Config:
     vel_noise_std       std of the velocity tracking error (m/s; paper's drones: ~0.3)
     smooth_temperature  APF smooth-surrogate temperature (0 = the paper's exact form; >0 only
                         while tuning, see apf.py)
+    scenario_loop       how a batch of scenarios is evaluated: vmap (all at once, best for the
+                        light known-map pipeline) | map (one after another: each scenario's
+                        voxel maps stay in cache and it stops when it ends, 1.1-1.5x faster
+                        for depth) | auto (map for depth perception, else vmap). Results are
+                        the same bit for bit.
     depth perception (goflock_jax.depth_perception; voxel edge = grid_cell):
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
     map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone
@@ -97,6 +102,7 @@ class Config:
     pos_noise_std: float = 0.0
     vel_noise_std: float = 0.0
     smooth_temperature: float = 0.0
+    scenario_loop: str = "auto"
     # depth perception
     camera: Camera = Camera()
     map_shape: tuple[int, int, int] = (40, 40, 16)
@@ -200,7 +206,11 @@ def load_params(path: str | Path) -> Params:
     return make_params(**data)
 
 
-_CONFIG_CHOICES = {"controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS}
+SCENARIO_LOOPS = ("auto", "vmap", "map")
+_CONFIG_CHOICES = {
+    "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,
+    "scenario_loop": SCENARIO_LOOPS,
+}  # fmt: skip
 
 
 def validate_config(cfg: Config, n_agents: int | None = None) -> Config:

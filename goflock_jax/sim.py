@@ -224,14 +224,29 @@ def rollout_scan(
     return _trajectory(records, final.converged)
 
 
+def over_scenarios(cfg: Config, fn, *xs):
+    """``fn`` applied to every row of the stacked arguments ``xs`` (leading axis B), as
+    ``Config.scenario_loop`` says: one ``vmap`` or a ``lax.map`` (scenarios one after another).
+    Each scenario's computation is the same either way, so the results are equal bit for bit."""
+    loop = cfg.scenario_loop
+    if loop == "auto":
+        loop = "map" if cfg.perception == "depth" else "vmap"
+    if loop == "map":
+        return jax.lax.map(lambda x: fn(*x), xs)
+    return jax.vmap(fn)(*xs)
+
+
 @partial(jax.jit, static_argnames=("cfg", "batched_params"))
 def batch_rollout(
     params: Params, cfg: Config, worlds: World, keys: jax.Array, batched_params: bool = False
 ) -> Trajectory:
     """Run a batch of scenarios: worlds and keys stacked on a leading axis of size B; params
     shared (scalar leaves) or, with ``batched_params=True``, one set per scenario."""
-    in_axes = (0 if batched_params else None, 0, 0)
-    return jax.vmap(lambda p, w, k: rollout(p, cfg, w, k), in_axes=in_axes)(params, worlds, keys)
+    if batched_params:
+        return over_scenarios(cfg, lambda p, w, k: rollout(p, cfg, w, k), params, worlds, keys)
+    return over_scenarios(cfg, lambda w, k: rollout(params, cfg, w, k), worlds, keys)
 
 
-__all__ = ["Percept", "batch_rollout", "initial_perception", "rollout", "rollout_scan"]
+__all__ = [
+    "Percept", "batch_rollout", "initial_perception", "over_scenarios", "rollout", "rollout_scan",
+]  # fmt: skip

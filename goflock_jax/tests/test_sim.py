@@ -54,6 +54,16 @@ def test_batch_equals_one_at_a_time_bitwise(batch, batched_traj):
             )
 
 
+def test_scenario_loops_agree_bitwise(batch, batched_traj):
+    worlds, keys = batch
+    mapped = sim.batch_rollout(make_params(), dataclasses.replace(NOISY, scenario_loop="map"),
+                               worlds, keys)  # fmt: skip
+    for name in ("pos", "vel", "active", "min_interagent", "min_obstacle", "w1"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(mapped, name)), np.asarray(getattr(batched_traj, name))
+        )
+
+
 def test_same_seed_same_result_and_noise_matters(batch, batched_traj):
     worlds, keys = batch
     again = sim.batch_rollout(make_params(), NOISY, worlds, keys)
