@@ -157,15 +157,18 @@ def next_yaw(cfg: Config, yaw, p, v, w1_prev, goal) -> jax.Array:
     return _wrap(yaw + cfg.heading_gain * _wrap(target - yaw))
 
 
-def render(cfg: Config, world: World, p, rotation, others, others_mask, key) -> jax.Array:
-    """Depth image f32[H,W] of one drone (visibility mode, then the camera's noise model)."""
+def render(
+    cfg: Config, world: World, p, rotation, others, others_mask, key, level: bool = False
+) -> jax.Array:
+    """Depth image f32[H,W] of one drone (visibility mode, then the camera's noise model);
+    ``level`` (static): ``rotation`` is a yaw only (see ``raycast_depth.render_depth``)."""
     cam = cfg.camera
     if cfg.drone_visibility == "invisible":
-        depth = rd.render_depth(world, cam, p, rotation)
+        depth = rd.render_depth(world, cam, p, rotation, level=level)
     else:
         depth = rd.render_depth(
             world, cam, p, rotation, others=others, other_radius=cfg.drone_radius,
-            others_mask=others_mask,
+            others_mask=others_mask, level=level,
         )  # fmt: skip
         if cfg.drone_visibility == "masked":
             depth = rd.mask_drones(
@@ -303,7 +306,7 @@ def _one(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_
     origin = jnp.where(move, moved_grid.origin, origin)
     # 3. image, 4. map
     others_mask = jnp.arange(others.shape[0]) != i
-    depth = render(cfg, world, p, rotation, others, others_mask, key)
+    depth = render(cfg, world, p, rotation, others, others_mask, key, level=body_rot is None)
     log_odds = integrate_projective(log_odds, origin, cell, depth, cfg.camera, p, rotation)
     occupied = log_odds > 0.0
     # 5. inflation
@@ -362,7 +365,8 @@ def depth_images(cfg: Config, world: World, state: DepthMaps, pos, key=None) -> 
     key = jax.random.PRNGKey(0) if key is None else key
 
     def one(i, p, yaw, k):
-        return render(cfg, world, p, rd.yaw_pitch_rotation(yaw), pos, jnp.arange(m) != i, k)
+        rot = rd.yaw_pitch_rotation(yaw)
+        return render(cfg, world, p, rot, pos, jnp.arange(m) != i, k, level=True)
 
     return jax.vmap(one)(jnp.arange(m), pos, state.yaw, jax.random.split(key, m))
 

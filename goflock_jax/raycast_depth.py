@@ -238,13 +238,34 @@ def _cull(prims, camera: Camera, position, rotation):
     return sel
 
 
+def _valid_first(prims):
+    """The primitives reordered so that the masked-in ones come first (stable), and their
+    count int32[]: loops over primitives then stop at the count."""
+    order = jnp.argsort(~prims["mask"], stable=True)
+    return {k: v[order] for k, v in prims.items()}, jnp.sum(prims["mask"], dtype=jnp.int32)
+
+
+def _loop_primitives(prims, hit_t, init):
+    """Running minimum of ``hit_t(one primitive) -> f32[...]`` over the masked-in primitives,
+    one at a time (the per-pixel working set stays in cache), stopping after the last one."""
+    prims, count = _valid_first(prims)
+
+    def body(state):
+        k, tmin = state
+        one = {name: v[k] for name, v in prims.items()}
+        return k + 1, jnp.minimum(tmin, hit_t(one))
+
+    return jax.lax.while_loop(lambda st: st[0] < count, body, (jnp.int32(0), init))[1]
+
+
 def _intersect(prims, origin, dirs, mode: str | None = None):
     """First hit distance t f32[P] along unit rays ``dirs`` f32[P,3] from ``origin`` f32[3]
     (+inf where no primitive is hit at t >= 0).
 
-    ``mode`` "scan": a ``lax.scan`` over primitives keeping a running minimum (the [P] working
-    set stays in cache: about 2x faster on CPU); "vector": all [P,K] pairs at once (one wide
-    kernel, meant for GPUs). Default: "scan" on the CPU backend, "vector" elsewhere.
+    ``mode`` "scan": a loop over the masked-in primitives keeping a running minimum (the [P]
+    working set stays in cache: about 2x faster on CPU, and masked-out slots cost nothing);
+    "vector": all [P,K] pairs at once (one wide kernel, meant for GPUs). Default: "scan" on the
+    CPU backend, "vector" elsewhere.
     """
     if mode is None:
         mode = "scan" if jax.default_backend() == "cpu" else "vector"
@@ -252,12 +273,75 @@ def _intersect(prims, origin, dirs, mode: str | None = None):
     if mode == "vector" or k <= 1:
         return _intersect_block(prims, origin, dirs)
 
-    def body(tmin, prim):
-        one = {name: v[None] for name, v in prim.items()}
-        return jnp.minimum(tmin, _intersect_block(one, origin, dirs)), None
+    def hit_t(one):
+        return _intersect_block({name: v[None] for name, v in one.items()}, origin, dirs)
 
-    t, _ = jax.lax.scan(body, jnp.full(dirs.shape[:1], jnp.inf, jnp.float32), prims)
-    return t
+    return _loop_primitives(prims, hit_t, jnp.full(dirs.shape[:1], jnp.inf, jnp.float32))
+
+
+def _level_ray_parts(camera: Camera):
+    """Camera-frame pixel rays scaled to x = 1, (1, y_col, z_row): y f32[W], z f32[H]."""
+    u = (np.arange(camera.width, dtype=np.float64) + 0.5) / camera.width * 2.0 - 1.0
+    v = (np.arange(camera.height, dtype=np.float64) + 0.5) / camera.height * 2.0 - 1.0
+    return (-u * camera.tan_half_h).astype(np.float32), (-v * camera.tan_half_v).astype(np.float32)
+
+
+def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
+    """Z-depth of the first hit f32[H,W] (+inf: none) for a LEVEL camera (rotation = a yaw
+    about +z only), by the same slab-and-quadric test as ``_intersect_block``.
+
+    With the rays scaled to camera-frame x = 1 the ray parameter is the z-depth itself, and
+    since the camera and every primitive turn about z only, the horizontal direction of a pixel
+    ray depends on its column alone and the vertical one on its row alone: the x/y slabs and
+    the horizontal quadric terms are computed per column [W], the z slab and vertical terms per
+    row [H], and only their combination per pixel (about half the per-pixel work).
+    """
+    y_col, z_row = (jnp.asarray(a) for a in _level_ray_parts(camera))
+    ex = cos_yaw - sin_yaw * y_col  # world direction, per column [W]
+    ey = sin_yaw + cos_yaw * y_col
+
+    def slab(o, d, h):
+        inv = 1.0 / jnp.where(jnp.abs(d) < _TINY, jnp.where(d < 0, -_TINY, _TINY), d)
+        t1, t2 = (-h - o) * inv, (h - o) * inv
+        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+
+    def hit_t(one):
+        cos, sin, (sx, sy_, sz), (hx, hy, hz), (wx, wy, wz) = (
+            one["cos"], one["sin"], one["s"], one["h"], one["w"]
+        )  # fmt: skip
+        rel = origin - one["c"]
+        ox = (cos * rel[0] + sin * rel[1]) * sx
+        oy = (-sin * rel[0] + cos * rel[1]) * sy_
+        oz = rel[2] * sz
+        dx = ((cos * ex + sin * ey) * sx)[None, :]  # [1,W]
+        dy = ((-sin * ex + cos * ey) * sy_)[None, :]
+        dz = (z_row * sz)[:, None]  # [H,1]
+        ax0, ax1 = slab(ox, dx, hx)
+        ay0, ay1 = slab(oy, dy, hy)
+        az0, az1 = slab(oz, dz, hz)
+        s0 = jnp.maximum(jnp.maximum(ax0, ay0), az0)
+        s1 = jnp.minimum(jnp.minimum(ax1, ay1), az1)
+        a = (wx * dx * dx + wy * dy * dy) + wz * dz * dz
+        b = (wx * ox * dx + wy * oy * dy) + wz * oz * dz
+        c = wx * ox * ox + wy * oy * oy + wz * oz * oz - 1.0
+        a_ok = a > 1e-12
+        a_safe = jnp.where(a_ok, a, 1.0)
+        m = b / a_safe
+        fx, fy, fz = ox - m * dx, oy - m * dy, oz - m * dz
+        disc = a_safe * (1.0 - (wx * fx * fx + wy * fy * fy + wz * fz * fz))
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        q = -(b + jnp.where(b >= 0, sq, -sq))
+        q_ok = jnp.abs(q) > 0
+        ta = q / a_safe
+        tb = jnp.where(q_ok, c / jnp.where(q_ok, q, 1.0), ta)
+        q_hit = jnp.where(a_ok, disc >= 0, c <= 0)
+        t0 = jnp.maximum(s0, jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf))
+        t1 = jnp.minimum(s1, jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf))
+        hit = q_hit & (t0 <= t1) & (t1 >= 0)
+        return jnp.where(hit, jnp.where(t0 >= 0, t0, t1), jnp.inf)
+
+    init = jnp.full((camera.height, camera.width), jnp.inf, jnp.float32)
+    return _loop_primitives(prims, hit_t, init)
 
 
 def _intersect_block(prims, origin, dirs):
@@ -340,6 +424,7 @@ def render_depth(
     others=None,
     other_radius=0.15,
     others_mask=None,
+    level: bool = False,
 ) -> jax.Array:
     """Z-depth image f32[H,W] of ``world`` seen from ``position`` with ``rotation`` (camera to
     world); +inf where there is no valid depth (see module docstring).
@@ -347,6 +432,9 @@ def render_depth(
     others        optional f32[K,3] centres of other drones, drawn as spheres of radius
                   ``other_radius`` (the "visible" mode; never culled)
     others_mask   optional bool[K]; False entries are not drawn (e.g. the drone itself)
+    level         static: the caller promises that ``rotation`` is a yaw about +z only (a level
+                  camera, e.g. ``yaw_pitch_rotation(yaw)``); uses the column/row-separable
+                  intersection on CPU (same image to float rounding, ~2x faster)
     """
     position = jnp.asarray(position, jnp.float32)
     rotation = jnp.asarray(rotation, jnp.float32)
@@ -354,6 +442,9 @@ def render_depth(
     if others is not None:
         extra = _sphere_primitives(jnp.asarray(others, jnp.float32), other_radius, others_mask)
         prims = {k: jnp.concatenate([prims[k], extra[k]], axis=0) for k in prims}
+    if level and jax.default_backend() == "cpu":
+        z = _intersect_level(prims, position, rotation[0, 0], rotation[1, 0], camera)
+        return jnp.where((z >= camera.near) & (z <= camera.far), z, jnp.inf)
     dirs = world_rays(camera, rotation).reshape(-1, 3)
     return _z_image(_intersect(prims, position, dirs), camera)
 

@@ -212,6 +212,40 @@ def test_matches_mj_ray_random_scenes(seed):
     assert_depth_equal(got, want)
 
 
+LEVEL_RENDER = jax.jit(rd.render_depth, static_argnums=1, static_argnames="level")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_level_camera_path_matches_mj_ray(seed):
+    """The column/row-separable path of a level camera against mj_ray: random boxes with yaw,
+    cylinders, ellipsoids and drone spheres, yaw from every quadrant, camera inside nothing."""
+    rng = np.random.default_rng(10 + seed)
+    yaw = rng.uniform(-np.pi, np.pi)
+    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    left = np.array([-fwd[1], fwd[0], 0.0])
+
+    def ahead(lo, hi, side):
+        return fwd * rng.uniform(lo, hi) + left * rng.uniform(-side, side)
+
+    boxes = [(ahead(2, 9, 3) + [0, 0, rng.uniform(0, 2)], rng.uniform(0.2, 2.0, 3),
+              rng.uniform(-3, 3)) for _ in range(4)]  # fmt: skip
+    cyls = [(*ahead(2, 9, 3)[:2], rng.uniform(0.1, 0.8), z0, z0 + rng.uniform(0.5, 3))
+            for z0 in rng.uniform(-1, 1.5, 4)]  # fmt: skip
+    ells = [(ahead(2, 9, 3) + [0, 0, rng.uniform(0, 2)], rng.uniform(0.2, 1.2, 3))
+            for _ in range(4)]  # fmt: skip
+    world = make_world(boxes, cyls, ells)
+    others = np.stack([ahead(1, 4, 1) + [0, 0, 1.0] for _ in range(2)]).astype(np.float32)
+    pos = np.array([0.0, 0.0, 1.0], np.float32)
+    rot = np.asarray(rd.yaw_pitch_rotation(yaw))
+    cam = dataclasses.replace(SMALL, max_primitives=None)
+    got = LEVEL_RENDER(world, cam, pos, rot, others, 0.2, level=True)
+    want = mj_depth(world_to_mjcf(world, others, 0.2), cam, pos, rot)
+    assert np.isfinite(want).sum() > 100
+    assert_depth_equal(got, want)
+    generic = LEVEL_RENDER(world, cam, pos, rot, others, 0.2, level=False)
+    assert_depth_equal(got, np.asarray(generic), tol=1e-4)
+
+
 def test_drone_spheres_visible_and_masked():
     others = np.array([[2.0, 0.0, 1.0], [3.0, 0.6, 1.2], [1.0, -0.3, 0.9]], np.float32)
     pos, rot = np.array([0.0, 0.0, 1.0]), np.eye(3, dtype=np.float32)
