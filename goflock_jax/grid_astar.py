@@ -307,10 +307,8 @@ def goal_seed(shape, goal_cell, free=None):
     """
     shape = tuple(int(s) for s in shape)
     g = jnp.asarray(goal_cell, jnp.float32)
-    grids = jnp.meshgrid(*[jnp.arange(n, dtype=jnp.float32) for n in shape], indexing="ij")
-    idx = jnp.stack(grids, -1)  # [X,Y,Z,3]
-    diff = idx - g
-    euclid = jnp.sqrt(jnp.sum(diff * diff, -1))
+    ax = [(jnp.arange(n, dtype=jnp.float32) - g[a]) ** 2 for a, n in enumerate(shape)]
+    euclid = jnp.sqrt(ax[0][:, None, None] + ax[1][None, :, None] + ax[2][None, None, :])
     border = np.zeros(shape, bool)
     border[0], border[-1] = True, True
     border[:, 0], border[:, -1] = True, True
@@ -320,7 +318,9 @@ def goal_seed(shape, goal_cell, free=None):
         border = border & jnp.asarray(free, bool)
     outside_seed = jnp.where(border, euclid, INF)
     gi = jnp.clip(nearest_cell(g), 0, jnp.asarray(shape) - 1)
-    inside_seed = jnp.full(shape, INF, jnp.float32).at[gi[0], gi[1], gi[2]].set(0.0)
+    at = [jnp.arange(n) == gi[a] for a, n in enumerate(shape)]  # separable: no scatter
+    inside_seed = jnp.where(at[0][:, None, None] & at[1][None, :, None] & at[2][None, None, :],
+                            0.0, INF)  # fmt: skip
     return jnp.where(_inside(shape, g), inside_seed, outside_seed).astype(jnp.float32)
 
 

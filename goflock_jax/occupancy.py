@@ -283,6 +283,15 @@ def _voxel_d2(occ, origin, cell, q, surface: bool):
     return jnp.where(occ, jnp.min(d2, axis=-1), jnp.inf)
 
 
+def _first_argmin(x):
+    """``jnp.argmin`` (first flat index of the minimum) of x f32[X, ...], by rows: the first
+    row holding the minimum, then the first minimum in that row. Same index; several times
+    faster on CPU than one (value, index) reduction over the whole grid."""
+    rows = x.reshape(x.shape[0], -1)
+    i = jnp.argmin(jnp.min(rows, axis=1))
+    return i * rows.shape[1] + jnp.argmin(rows[i])
+
+
 def _voxel_lo(v, shape, origin, cell):
     idx = jnp.stack(jnp.unravel_index(v, shape)).astype(jnp.float32)
     return origin + idx * cell
@@ -293,9 +302,9 @@ def nearest_occupied(occ, origin, cell: float, p, surface: bool = True) -> Neare
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
     p = jnp.asarray(p, jnp.float32)
-    d2 = _voxel_d2(occ, origin, cell, p[None], surface).reshape(-1)
-    v = jnp.argmin(d2)
-    any_occ = jnp.isfinite(d2[v])
+    d2 = _voxel_d2(occ, origin, cell, p[None], surface)
+    v = _first_argmin(d2)
+    any_occ = jnp.isfinite(d2.reshape(-1)[v])
     lo = _voxel_lo(v, occ.shape, origin, cell)
     pt = jnp.clip(p, lo, lo + cell) if surface else lo + 0.5 * cell
     far_pt = p + jnp.array([FAR, 0.0, 0.0], jnp.float32)
@@ -329,9 +338,9 @@ def segment_nearest_occupied(
     b = jnp.asarray(b, jnp.float32)
     s = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32) if n_samples > 1 else jnp.zeros(1)
     q = a + s[:, None] * (b - a)  # [n,3]
-    d2v = _voxel_d2(occ, origin, cell, q, surface).reshape(-1)
-    v = jnp.argmin(d2v)
-    any_occ = jnp.isfinite(d2v[v])
+    d2v = _voxel_d2(occ, origin, cell, q, surface)
+    v = _first_argmin(d2v)
+    any_occ = jnp.isfinite(d2v.reshape(-1)[v])
     lo_v = _voxel_lo(v, occ.shape, origin, cell)
     hi_v = lo_v + cell
     near_v = jnp.clip(q, lo_v, hi_v) if surface else jnp.broadcast_to(lo_v + 0.5 * cell, q.shape)

@@ -137,9 +137,12 @@ def yaw_pitch_rotation(yaw, pitch=0.0) -> jax.Array:
 
 
 def _rotate(v, rotation):
-    """``rotation @ v`` for v [..., 3], as exact float32 multiply-adds (a matmul could run in
-    TF32 on a GPU, which costs millimetres of depth)."""
-    return jnp.sum(v[..., None, :] * rotation, axis=-1)
+    """``rotation @ v`` for v [..., 3], as exact float32 multiply-adds written per component
+    (a matmul could run in TF32 on a GPU, which costs millimetres of depth; a reduction over
+    the minor axis of 3 is slow on CPU)."""
+    r = rotation
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return jnp.stack([r[i, 0] * x + r[i, 1] * y + r[i, 2] * z for i in range(3)], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
