@@ -170,7 +170,8 @@ def bench_stages(scenario, batch):
         return jax.jit(jax.vmap(lambda w, *xs: jax.vmap(lambda *x: fn(w, *x))(*xs)))
 
     def raycast(w, i, p, r, allpos):
-        return depth_perception.render(cfg, w, p, r, allpos, jnp.arange(m) != i, keys[0])
+        others = jnp.arange(m) != i  # level: point-mass cameras turn about z only
+        return depth_perception.render(cfg, w, p, r, allpos, others, keys[0], level=True)
 
     @per_drone
     def voxelise(w, lo, org, depth, p, r):

@@ -26,7 +26,8 @@ noise" below). Per drone, one update does:
    goal seeds unchanged for several updates (see warm start). Planning cost is set by the
    window, never by the world.
 3. **Depth image** ``raycast_depth.render_depth`` with ``Config.camera`` (default RealSense
-   D435-like: 87° x 58°, 64 x 48, 0.2-10 m, nearest 32 primitives). Other drones
+   D435-like: 87° x 58°, 64 x 48, 0.2-10 m, nearest 32 primitives; the level-camera path for
+   the point mass). Other drones
    (``drone_visibility``): ``"invisible"`` (the paper's workaround: not drawn), ``"visible"``
    (drawn as spheres of ``drone_radius``, so they enter the map as obstacles and are carved
    out again once seen elsewhere), ``"masked"`` (drawn, then the pixels whose ray meets a
@@ -60,7 +61,9 @@ noise" below). Per drone, one update does:
    plan (only cells were freed or unchanged), the seeds are unchanged or new and every old path
    is still valid, so the previous distance field is an upper bound of the new one; Gauss-Seidel
    sweeps from an achievable upper bound converge to the same unique fixed point, and the
-   result is exact (tested against a cold start). Otherwise the sweeps start from +inf. Rounds
+   result is exact (tested against a cold start). Otherwise the sweeps start from +inf.
+   Convergence is proved by one 26-neighbour Jacobi relaxation that changes nothing
+   (``grid_astar.sweep_to_fixed_point``), so an unchanged map costs no sweep at all. Rounds
    are capped at ``wavefront_rounds``; ``planner_converged`` is False if a cap was hit.
 7. **Percept**: w1 by ``grid_astar.select_w1`` (farthest descent-path cell in line of sight),
    w2 by ``occupancy.nearest_occupied`` and w3/w4 by ``occupancy.segment_nearest_occupied``

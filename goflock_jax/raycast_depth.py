@@ -20,6 +20,13 @@ quadric ``sum_i w_i x_i^2 <= 1``. A box is three slabs (no quadric), a vertical 
 z-slab and the quadric x^2 + y^2 <= 1 (scaled by the radius), an ellipsoid or a drone sphere is the
 quadric alone. The ray's parameter interval is the intersection of the slab and quadric intervals.
 
+Level cameras (``render_depth(..., level=True)``, used for the point-mass drones, whose camera
+only turns about z): with the rays scaled to camera-frame x = 1 the ray parameter is the z-depth,
+and a pixel's horizontal direction depends on its column only, its vertical one on its row only;
+the slab and quadric terms are then computed per column and per row and combined per pixel (the
+same test, ~4x less work; tested against ``mj_ray``). Primitives are intersected one at a time
+in a loop that stops after the last one that survived culling.
+
 Culling: only the ``Camera.max_primitives`` primitives nearest the camera (distance to the
 primitive's bounding sphere; all types together, one ``lax.top_k``) are intersected, so the cost
 per pixel does not grow with the world. Primitives that cannot produce a valid depth are dropped
