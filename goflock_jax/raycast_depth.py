@@ -310,11 +310,6 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
     ex = cos_yaw - sin_yaw * y_col  # world direction, per column [W]
     ey = sin_yaw + cos_yaw * y_col
 
-    def slab(o, d, h):
-        inv = 1.0 / jnp.where(jnp.abs(d) < _TINY, jnp.where(d < 0, -_TINY, _TINY), d)
-        t1, t2 = (-h - o) * inv, (h - o) * inv
-        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
-
     def hit_t(one):
         cos, sin, (sx, sy_, sz), (hx, hy, hz), (wx, wy, wz) = (
             one["cos"], one["sin"], one["s"], one["h"], one["w"]
@@ -326,29 +321,7 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
         dx = ((cos * ex + sin * ey) * sx)[None, :]  # [1,W]
         dy = ((-sin * ex + cos * ey) * sy_)[None, :]
         dz = (z_row * sz)[:, None]  # [H,1]
-        ax0, ax1 = slab(ox, dx, hx)
-        ay0, ay1 = slab(oy, dy, hy)
-        az0, az1 = slab(oz, dz, hz)
-        s0 = jnp.maximum(jnp.maximum(ax0, ay0), az0)
-        s1 = jnp.minimum(jnp.minimum(ax1, ay1), az1)
-        a = (wx * dx * dx + wy * dy * dy) + wz * dz * dz
-        b = (wx * ox * dx + wy * oy * dy) + wz * oz * dz
-        c = wx * ox * ox + wy * oy * oy + wz * oz * oz - 1.0
-        a_ok = a > 1e-12
-        a_safe = jnp.where(a_ok, a, 1.0)
-        m = b / a_safe
-        fx, fy, fz = ox - m * dx, oy - m * dy, oz - m * dz
-        disc = a_safe * (1.0 - (wx * fx * fx + wy * fy * fy + wz * fz * fz))
-        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-        q = -(b + jnp.where(b >= 0, sq, -sq))
-        q_ok = jnp.abs(q) > 0
-        ta = q / a_safe
-        tb = jnp.where(q_ok, c / jnp.where(q_ok, q, 1.0), ta)
-        q_hit = jnp.where(a_ok, disc >= 0, c <= 0)
-        t0 = jnp.maximum(s0, jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf))
-        t1 = jnp.minimum(s1, jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf))
-        hit = q_hit & (t0 <= t1) & (t1 >= 0)
-        return jnp.where(hit, jnp.where(t0 >= 0, t0, t1), jnp.inf)
+        return _local_hit_t((ox, oy, oz), (dx, dy, dz), (hx, hy, hz), (wx, wy, wz))
 
     init = jnp.full((camera.height, camera.width), jnp.inf, jnp.float32)
     return _loop_primitives(prims, hit_t, init)
@@ -375,20 +348,29 @@ def _intersect_block(prims, origin, dirs):
     dy = (-sin * ux + cos * uy) * sy
     dz = uz * sz
 
-    # Slabs |x_i| <= h_i (h = inf: no slab).
-    def slab(o, d, h):
-        inv = 1.0 / jnp.where(jnp.abs(d) < _TINY, jnp.where(d < 0, -_TINY, _TINY), d)
-        t1 = (-h - o) * inv
-        t2 = (h - o) * inv
-        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+    t = _local_hit_t((ox, oy, oz), (dx, dy, dz), (hx, hy, hz), (wx, wy, wz))
+    return jnp.min(jnp.where(prims["mask"], t, jnp.inf), axis=-1)
 
-    ax0, ax1 = slab(ox, dx, hx)
-    ay0, ay1 = slab(oy, dy, hy)
-    az0, az1 = slab(oz, dz, hz)
+
+def _slab(o, d, h):
+    """Ray-parameter interval of the slab |o + t d| <= h (h = inf: no slab)."""
+    inv = 1.0 / jnp.where(jnp.abs(d) < _TINY, jnp.where(d < 0, -_TINY, _TINY), d)
+    t1 = (-h - o) * inv
+    t2 = (h - o) * inv
+    return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+
+
+def _local_hit_t(o, d, h, w):
+    """First hit parameter t >= 0 (+inf: none) of rays o + t d in a primitive's local frame
+    (tuples of broadcastable per-axis arrays): intersection of the slabs |x_i| <= h_i and the
+    quadric sum w_i x_i^2 <= 1 (boxes: w = 0, always inside). A ray starting inside reports
+    where it leaves."""
+    (ox, oy, oz), (dx, dy, dz), (wx, wy, wz) = o, d, w
+    ax0, ax1 = _slab(ox, dx, h[0])
+    ay0, ay1 = _slab(oy, dy, h[1])
+    az0, az1 = _slab(oz, dz, h[2])
     s0 = jnp.maximum(jnp.maximum(ax0, ay0), az0)
     s1 = jnp.minimum(jnp.minimum(ax1, ay1), az1)
-
-    # Quadric sum w x^2 <= 1 (boxes: w = 0, always inside).
     a = wx * dx * dx + wy * dy * dy + wz * dz * dz
     b = wx * ox * dx + wy * oy * dy + wz * oz * dz
     c = wx * ox * ox + wy * oy * oy + wz * oz * oz - 1.0
@@ -403,14 +385,10 @@ def _intersect_block(prims, origin, dirs):
     ta = q / a_safe
     tb = jnp.where(q_ok, c / jnp.where(q_ok, q, 1.0), ta)
     q_hit = jnp.where(a_ok, disc >= 0, c <= 0)
-    q0 = jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf)
-    q1 = jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf)
-
-    t0 = jnp.maximum(s0, q0)
-    t1 = jnp.minimum(s1, q1)
-    hit = prims["mask"] & q_hit & (t0 <= t1) & (t1 >= 0)
-    t = jnp.where(hit, jnp.where(t0 >= 0, t0, t1), jnp.inf)
-    return jnp.min(t, axis=-1)
+    t0 = jnp.maximum(s0, jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf))
+    t1 = jnp.minimum(s1, jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf))
+    hit = q_hit & (t0 <= t1) & (t1 >= 0)
+    return jnp.where(hit, jnp.where(t0 >= 0, t0, t1), jnp.inf)
 
 
 def _z_image(t_flat, camera: Camera, valid_range=True):
