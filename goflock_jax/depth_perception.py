@@ -282,10 +282,31 @@ def init(params: Params, cfg: Config, world: World, key) -> DepthMaps:
     )
 
 
-def _one(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_rot=None):
-    """Update drone i: returns (new state row, Percept, converged). With ``body_rot`` f32[3,3]
-    (a rigid-body drone's body → world rotation) the camera is fixed to the body, tilt
-    included, instead of following the heading rule."""
+def move_window(cfg: Config, log_odds, origin, p):
+    """Step 2 (window hysteresis) for one drone: (log_odds, origin, moved bool[]).
+
+    A ``lax.cond``: in a scenario-by-scenario loop (``Config.scenario_loop``) the grid is only
+    shifted for the drones whose window moves (about one update in five at 2 m/s)."""
+    cell = cfg.grid_cell
+    here = jnp.floor((p - origin) / cell).astype(jnp.int32) - _centre_cell(cfg)
+    margin = np.minimum(cfg.recenter_margin, _centre_cell(cfg) - 1)
+    move = jnp.any(jnp.abs(here) > margin)
+
+    def shift(grid):
+        moved = occ_lib.recenter(
+            occ_lib.VoxelGrid(*grid, cell), grid[1] + here.astype(jnp.float32) * cell
+        )
+        return moved.log_odds, moved.origin
+
+    log_odds, origin = jax.lax.cond(move, shift, lambda grid: grid, (log_odds, origin))
+    return log_odds, origin, move
+
+
+def _one(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key, body_rot=None):
+    """Update drone i, whose window ``move_window`` has already placed (``moved``: it moved
+    now): returns (new state row, Percept, converged). With ``body_rot`` f32[3,3] (a
+    rigid-body drone's body → world rotation) the camera is fixed to the body, tilt included,
+    instead of following the heading rule."""
     cell = cfg.grid_cell
     shape = cfg.map_shape
     log_odds, origin, yaw, w1_prev, dist_prev, free_prev, planned, _ = state_i
@@ -298,15 +319,7 @@ def _one(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_
     else:  # body frame = camera frame: x forward, y left, z up
         rotation = body_rot
         yaw = jnp.arctan2(body_rot[1, 0], body_rot[0, 0])
-    # 2. window (hysteresis)
-    here = jnp.floor((p - origin) / cell).astype(jnp.int32) - _centre_cell(cfg)
-    margin = np.minimum(cfg.recenter_margin, _centre_cell(cfg) - 1)
-    move = jnp.any(jnp.abs(here) > margin)
-    moved_grid = occ_lib.recenter(
-        occ_lib.VoxelGrid(log_odds, origin, cell), origin + here.astype(jnp.float32) * cell
-    )
-    log_odds = jnp.where(move, moved_grid.log_odds, log_odds)
-    origin = jnp.where(move, moved_grid.origin, origin)
+    # 2. window: moved by update() (move_window)
     # 3. image, 4. map
     others_mask = jnp.arange(others.shape[0]) != i
     depth = render(cfg, world, p, rotation, others, others_mask, key, level=body_rot is None)
@@ -319,7 +332,7 @@ def _one(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_
     goal_cell = grid_astar.world_to_cell(goal, origin, cell)
     seed = grid_astar.goal_seed(shape, goal_cell, free=free)
     if cfg.warm_start:
-        warm = planned & ~move & ~jnp.any(free_prev & ~free)
+        warm = planned & ~moved & ~jnp.any(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
         init_d = jnp.full(shape, jnp.inf, jnp.float32)
@@ -345,19 +358,21 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     pos = jax.lax.stop_gradient(pos.astype(jnp.float32))
     vel = jax.lax.stop_gradient(vel.astype(jnp.float32))
     keys = jax.random.split(key, m)
+    log_odds, origin, moved = jax.lax.map(
+        lambda x: move_window(cfg, *x), (state.log_odds, state.origin, pos)
+    )
     rows = (
-        state.log_odds, state.origin, state.yaw, state.w1, state.dist, state.free, state.planned,
-        state.rounds,
+        log_odds, origin, state.yaw, state.w1, state.dist, state.free, state.planned, state.rounds,
     )  # fmt: skip
     if rot is None:
         new_rows, percepts, converged = jax.vmap(
-            lambda s, i, p, v, k: _one(params, cfg, world, s, i, p, v, pos, k)
-        )(rows, jnp.arange(m), pos, vel, keys)
+            lambda s, mv, i, p, v, k: _one(params, cfg, world, s, mv, i, p, v, pos, k)
+        )(rows, moved, jnp.arange(m), pos, vel, keys)
     else:
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
         new_rows, percepts, converged = jax.vmap(
-            lambda s, i, p, v, k, r: _one(params, cfg, world, s, i, p, v, pos, k, r)
-        )(rows, jnp.arange(m), pos, vel, keys, rot)
+            lambda s, mv, i, p, v, k, r: _one(params, cfg, world, s, mv, i, p, v, pos, k, r)
+        )(rows, moved, jnp.arange(m), pos, vel, keys, rot)
     return DepthMaps(*new_rows), percepts, jnp.all(converged)
 
 
