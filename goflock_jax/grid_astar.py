@@ -178,26 +178,21 @@ def _sweep_round(d, free, free_t):
     return jnp.transpose(dz, (1, 2, 0))
 
 
-def _shift_min(a, axis: int):
-    """min(a[i-1], a[i+1]) along ``axis`` (+inf outside the grid)."""
-    n = a.shape[axis]
-    pad = [(0, 0)] * a.ndim
-    pad[axis] = (1, 1)
-    p = jnp.pad(a, pad, constant_values=INF)
-    lo, hi = lax.slice_in_dim(p, 0, n, axis=axis), lax.slice_in_dim(p, 2, n + 2, axis=axis)
-    return jnp.minimum(lo, hi)
-
-
 def bellman_relax(d, free, seed):
     """One Jacobi relaxation over all 26 neighbours: ``min(d, seed, min_nbr d[nbr] + cost)`` on
     free cells, +inf elsewhere. Separable: the neighbours with k non-zero offset components
-    (cost √k) are reached by k of the per-axis shifted minima."""
-    z1 = _shift_min(d, 2)
-    y1 = _shift_min(d, 1)
-    yz = _shift_min(z1, 1)
-    one = jnp.minimum(jnp.minimum(_shift_min(d, 0), y1), z1)
-    two = jnp.minimum(jnp.minimum(_shift_min(y1, 0), _shift_min(z1, 0)), yz)
-    three = _shift_min(yz, 0)
+    (cost √k) are reached by k nested per-axis minima of the ±1 neighbours, all read as
+    slices of one +inf-padded copy."""
+    p = jnp.pad(d, 1, constant_values=INF)  # [X+2, Y+2, Z+2]
+    c = slice(1, -1)
+    z1 = jnp.minimum(p[:, :, :-2], p[:, :, 2:])  # [X+2, Y+2, Z]
+    y1 = jnp.minimum(p[:, :-2, c], p[:, 2:, c])  # [X+2, Y, Z]
+    yz = jnp.minimum(z1[:, :-2], z1[:, 2:])  # [X+2, Y, Z]
+    one = jnp.minimum(jnp.minimum(p[:-2, c, c], p[2:, c, c]), jnp.minimum(y1[c], z1[c, c]))
+    two = jnp.minimum(
+        jnp.minimum(jnp.minimum(y1[:-2], y1[2:]), jnp.minimum(z1[:-2, c], z1[2:, c])), yz[c]
+    )
+    three = jnp.minimum(yz[:-2], yz[2:])
     cand = jnp.minimum(jnp.minimum(one + 1.0, two + jnp.float32(SQRT2)), three + jnp.float32(SQRT3))
     return jnp.where(free, jnp.minimum(jnp.minimum(d, seed), cand), INF)
 
