@@ -6,11 +6,11 @@
 For each scenario (``forest``, ``pillars``; 9 drones, default camera 64 x 48, 5 Hz perception,
 30 Hz navigation, point mass) and batch size it reports:
 
-* drone-seconds simulated per wall-clock second of ``sim.batch_rollout`` with
-  ``perception="depth"`` (drone-seconds = 9 x the simulated time of every scenario, counting each
-  scenario until it ends; the batch runs until its last scenario ends or ``--t-max``), the
-  batch sharded over ``--devices`` host devices (``--xla_force_host_platform_device_count``,
-  one per core; ``NamedSharding`` over the scenario axis);
+* drone-seconds simulated per wall-clock second of the studies' chunk runner
+  (``parallel.chunk_runner``: ``sim.rollout`` with ``perception="depth"``, drone-seconds = 9 x
+  the simulated time of every scenario, counting each scenario until it ends or ``--t-max``),
+  the batch split over ``--devices`` host devices (``--xla_force_host_platform_device_count``,
+  one per core) with ``shard_map``;
 * compile time (first call minus a timed call) and peak resident memory (``ru_maxrss``, of the
   whole process so far);
 * the share of time in each stage, measured by jitted stage functions vmapped over the same
@@ -28,6 +28,7 @@ the largest batch) and ``vs_numpy_loop``. ``--quick``: batches 1,8, t_max 6 s, f
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
@@ -63,7 +64,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from goflock_jax import apf, depth_perception, grid_astar, sim  # noqa: E402
+from goflock_jax import apf, depth_perception, grid_astar, parallel, sim  # noqa: E402
 from goflock_jax import occupancy as occ_lib  # noqa: E402
 from goflock_jax import raycast_depth as rd  # noqa: E402
 from goflock_jax import world as world_lib  # noqa: E402
@@ -90,14 +91,6 @@ def worlds_for(scenario: str, n: int):
     )
 
 
-def shard(tree, devices):
-    if len(devices) <= 1:
-        return tree
-    mesh = jax.sharding.Mesh(np.array(devices), ("s",))
-    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("s"))
-    return jax.device_put(tree, spec)
-
-
 def time_call(fn, *args, reps=1):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
@@ -118,9 +111,12 @@ def bench_rollout(scenario, batch, t_max, devices):
     params = make_params(phi_max=2.0)
     cfg = make_cfg(scenario, t_max)
     n_dev = len(devices) if batch % len(devices) == 0 else 1
-    worlds = shard(worlds_for(scenario, batch), devices[:n_dev])
-    keys = shard(jnp.stack([jax.random.PRNGKey(i) for i in range(batch)]), devices[:n_dev])
-    first, best, traj = time_call(sim.batch_rollout, params, cfg, worlds, keys)
+    # The studies' own runner: the batch split over the devices with shard_map, each device
+    # running its scenarios one after another (Config.scenario_loop "auto" = map for depth).
+    runner = parallel.chunk_runner(cfg, n_dev)
+    worlds = worlds_for(scenario, batch)
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(batch)])
+    first, best, (_, traj) = time_call(runner, params, worlds, keys)
     active = np.asarray(traj.active)  # [B, T]
     drone_s = float(active.sum()) * N_AGENTS / cfg.nav_hz
     return {
@@ -411,18 +407,32 @@ class NumpyPipeline:
                 prev = d[i]
         return d
 
+    @staticmethod
+    def _bellman(d, free, seed):
+        """26-neighbour Jacobi relaxation (the convergence test, as grid_astar's)."""
+        p = np.pad(d, 1, constant_values=np.inf)
+        best = np.minimum(d, seed)
+        n = d.shape
+        for o in itertools.product((-1, 0, 1), repeat=3):
+            if o != (0, 0, 0):
+                sl = p[1 + o[0] : 1 + o[0] + n[0], 1 + o[1] : 1 + o[1] + n[1],
+                       1 + o[2] : 1 + o[2] + n[2]]  # fmt: skip
+                best = np.minimum(best, sl + np.sqrt(np.abs(o).sum()))
+        return np.where(free, best, np.inf)
+
     def wavefront(self, free, seed):
         free = free | np.isfinite(seed)
         d = np.where(free, seed, np.inf)
+        relaxed = self._bellman(d, free, seed)
         for _ in range(self.cfg.wavefront_rounds):
-            old = d.copy()
-            d = self._sweep(d, free, True)
+            if np.array_equal(relaxed, d):
+                break
+            d = self._sweep(relaxed, free, True)
             d = self._sweep(d.transpose(1, 0, 2).copy(), free.transpose(1, 0, 2), True)
             d = d.transpose(1, 0, 2)
             d = self._sweep(d.transpose(2, 0, 1).copy(), free.transpose(2, 0, 1), False)
             d = d.transpose(1, 2, 0).copy()
-            if np.array_equal(d, old):
-                break
+            relaxed = self._bellman(d, free, seed)
         return d
 
     def goal_seed(self, free, gcell):
