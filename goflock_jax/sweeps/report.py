@@ -103,13 +103,12 @@ NOTES: dict[tuple, str] = {
         "already passed drags stuck drones into the wall's end"
     ),
     ("forest",): (
-        "**Smaller than the sweep's default.** Depth perception (`perception = depth`) is the "
-        "costliest mode (≈ 16-39 drone-s of flight per second of wall time on the shared 2 "
-        "cores, docs/perception.md), so this session ran 80 flights at φmax = 2 m/s and 20 at "
-        "1 m/s (the same seeds as the sweep's first runs: `goflock run --scenario forest "
-        "--perception depth --speed S --runs N`), not the sweep's 200 per speed. The full "
-        "study is the sweep's default command (`python -m goflock_jax.sweeps.forest --out "
-        "results/forest`, resumable). Obstacle collisions include the ground as well as trees "
+        "The sweep's default: 100 runs per layout and speed with depth perception "
+        "(`python -m goflock_jax.sweeps.forest --out results/forest`, resumable; 521 s for the "
+        "last 152 flights at 1 m/s and 354 s for the 200 at 2 m/s on the 2 cores, ~180 "
+        "drone-s of flight per second). Every failure but one is an obstacle collision, and "
+        "17 of the 19 happen in layout 0 (why that layout is harder was not inspected run by "
+        "run); every plan converged. Obstacle collisions include the ground as well as trees "
         "(runs.csv does not separate them)."
     ),
     ("discussion",): (
