@@ -134,9 +134,13 @@ NOTES: dict[tuple, str] = {
         "the obstacle; with an exact w2 and eq. 5 along p̂(i−w2), no neighbour term inside σs "
         "points at the pillar, and in the run we looked at (the figure) the 6-drone flock with "
         "τ = 2 m passes on one side as one group. "
-        "We think the paper's mode-2 failures need a late or noisy w2 (depth-map perception) or "
-        "slower drone dynamics, which the known-map point-mass setup does not have; a depth-"
-        "perception ablation (`--set perception=depth`) is the next check."
+        "We thought the paper's mode-2 failures might need a late or noisy w2 and checked it "
+        "with depth perception (`python -m goflock_jax.sweeps.ablation --out "
+        "results/ablation-depth --set perception=depth --controllers ablation-2`, 100 runs, "
+        "45 s): mode 2 then succeeds in 88 % (6 obstacle collisions, 6 time-outs), mode 3 in "
+        "94 % (no obstacle collision, 6 inter-agent collisions); the voxel w2 does raise mode "
+        "2's obstacle collisions from 0 to 6 %, still far from 'most runs'. Slower "
+        "(rigid-body) dynamics were not tried."
     ),
 }
 
