@@ -1,7 +1,7 @@
 """Benchmark the full depth-perception pipeline (raycast -> voxel map -> plan -> APF + dynamics).
 
     python bench/pipeline.py [--quick] [--batches 1,64,256] [--scenarios forest,pillars]
-                             [--t-max 20] [--numpy-seconds 2] [--devices 2] [--json FILE]
+                             [--t-max 20] [--numpy-seconds T] [--devices 2] [--json FILE]
 
 For each scenario (``forest``, ``pillars``; 9 drones, default camera 64 x 48, 5 Hz perception,
 30 Hz navigation, point mass) and batch size it reports:
@@ -18,8 +18,9 @@ For each scenario (``forest``, ``pillars``; 9 drones, default camera 64 x 48, 5 
   voxelise (fusion + inflation), plan (wavefront, w1 and the w2/w3/w4 map queries), APF +
   dynamics (the 6 navigation ticks of one perception period);
 * a plain NumPy implementation of the same per-drone pipeline, looped in Python over drones and
-  ticks (what one ROS node per drone amounts to), timed on ``--numpy-seconds`` of flight of one
-  forest scenario, and the ratio of the batch-256 forest figure to it.
+  ticks (what one ROS node per drone amounts to), timed on ``--numpy-seconds`` (default
+  ``--t-max``) of flight of one forest scenario, and the ratio of the batch-256 forest figure to
+  it.
 
 ``--json FILE`` writes every figure; top-level ``drone_seconds_per_second`` (forest, 9 drones x
 the largest batch) and ``vs_numpy_loop``. ``--quick``: batches 1,8, t_max 6 s, forest only.
@@ -42,13 +43,18 @@ def _parse():
     ap.add_argument("--batches", default="1,64,256")
     ap.add_argument("--scenarios", default="forest,pillars")
     ap.add_argument("--t-max", type=float, default=20.0, help="simulated seconds per rollout")
-    ap.add_argument("--numpy-seconds", type=float, default=2.0, help="NumPy loop flight (s)")
+    ap.add_argument(
+        "--numpy-seconds", type=float, default=None,
+        help="NumPy loop flight (s; default: --t-max, the same flights as the JAX runs)",
+    )  # fmt: skip
     ap.add_argument("--devices", type=int, default=2, help="host devices (cores) to shard over")
     ap.add_argument("--no-stages", action="store_true")
     ap.add_argument("--json", default=None, metavar="FILE")
     a = ap.parse_args()
     if a.quick:
         a.batches, a.scenarios, a.t_max = "1,8", "forest", 6.0
+    if a.numpy_seconds is None:
+        a.numpy_seconds = a.t_max
     return a
 
 
