@@ -286,7 +286,8 @@ def move_window(cfg: Config, log_odds, origin, p):
     """Step 2 (window hysteresis) for one drone: (log_odds, origin, moved bool[]).
 
     A ``lax.cond``: in a scenario-by-scenario loop (``Config.scenario_loop``) the grid is only
-    shifted for the drones whose window moves (about one update in five at 2 m/s)."""
+    shifted for the drones whose window moves (at 2 m/s at most every fifth update: the window
+    moves after more than ``recenter_margin`` = 4 cells, 2 m)."""
     cell = cfg.grid_cell
     here = jnp.floor((p - origin) / cell).astype(jnp.int32) - _centre_cell(cfg)
     margin = np.minimum(cfg.recenter_margin, _centre_cell(cfg) - 1)

@@ -233,7 +233,7 @@ def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResu
     seed_cost  f32[X,Y,Z]   +inf where the cell is not a source; a cell with a finite seed is
                             treated as free (so a goal inside an inflated obstacle still seeds)
     max_rounds static cap on sweep rounds (each round = 6 directional slab sweeps; typical
-               clutter needs 1-3 rounds)
+               clutter needs 1-4 rounds)
 
     Returns :class:`WavefrontResult`; ``dist`` is exact to float32 rounding when ``converged``.
     """

@@ -111,13 +111,19 @@ class Camera:
         return self.far * math.sqrt(1.0 + self.tan_half_h**2 + self.tan_half_v**2)
 
 
+def _level_ray_parts(camera: Camera):
+    """Camera-frame pixel rays scaled to x = 1, (1, y_col, z_row): y f64[W] (+y left),
+    z f64[H] (+z up, row 0 at the top)."""
+    u = (np.arange(camera.width, dtype=np.float64) + 0.5) / camera.width * 2.0 - 1.0
+    v = (np.arange(camera.height, dtype=np.float64) + 0.5) / camera.height * 2.0 - 1.0
+    return -u * camera.tan_half_h, -v * camera.tan_half_v
+
+
 def _camera_rays_np(camera: Camera) -> np.ndarray:
-    h, w = camera.height, camera.width
-    u = (np.arange(w, dtype=np.float64) + 0.5) / w * 2.0 - 1.0  # -1 left .. +1 right
-    v = (np.arange(h, dtype=np.float64) + 0.5) / h * 2.0 - 1.0  # -1 top .. +1 bottom
-    y = -u * camera.tan_half_h  # left is +y
-    z = -v * camera.tan_half_v  # top is +z
-    d = np.stack(np.broadcast_arrays(np.ones((h, w)), y[None, :], z[:, None]), axis=-1)
+    y, z = _level_ray_parts(camera)
+    d = np.stack(
+        np.broadcast_arrays(np.ones((camera.height, camera.width)), y[None, :], z[:, None]), axis=-1
+    )
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
 
 
@@ -289,13 +295,6 @@ def _intersect(prims, origin, dirs, mode: str | None = None):
     return _loop_primitives(prims, hit_t, jnp.full(dirs.shape[:1], jnp.inf, jnp.float32))
 
 
-def _level_ray_parts(camera: Camera):
-    """Camera-frame pixel rays scaled to x = 1, (1, y_col, z_row): y f32[W], z f32[H]."""
-    u = (np.arange(camera.width, dtype=np.float64) + 0.5) / camera.width * 2.0 - 1.0
-    v = (np.arange(camera.height, dtype=np.float64) + 0.5) / camera.height * 2.0 - 1.0
-    return (-u * camera.tan_half_h).astype(np.float32), (-v * camera.tan_half_v).astype(np.float32)
-
-
 def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
     """Z-depth of the first hit f32[H,W] (+inf: none) for a LEVEL camera (rotation = a yaw
     about +z only), by the same slab-and-quadric test as ``_intersect_block``.
@@ -304,9 +303,9 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
     since the camera and every primitive turn about z only, the horizontal direction of a pixel
     ray depends on its column alone and the vertical one on its row alone: the x/y slabs and
     the horizontal quadric terms are computed per column [W], the z slab and vertical terms per
-    row [H], and only their combination per pixel (about half the per-pixel work).
+    row [H], and only their combination per pixel.
     """
-    y_col, z_row = (jnp.asarray(a) for a in _level_ray_parts(camera))
+    y_col, z_row = (jnp.asarray(a, jnp.float32) for a in _level_ray_parts(camera))
     ex = cos_yaw - sin_yaw * y_col  # world direction, per column [W]
     ey = sin_yaw + cos_yaw * y_col
 
