@@ -246,12 +246,13 @@ def blocked_cells(occupied, delta, cell: float, max_cells: int) -> jax.Array:
     return _dilate_cube3(ball)
 
 
-def plan_distance(free, seed, init, max_rounds: int):
+def plan_distance(free, seed, init, max_rounds: int, warm=True):
     """Wavefront from ``seed`` f32[X,Y,Z] on ``free``, sweep rounds started from ``init`` (an
-    achievable upper bound, e.g. +inf or a valid previous field); returns
+    achievable upper bound, e.g. +inf or a valid previous field); ``warm`` bool[]: ``init`` is
+    a previous field (else +inf: no convergence test before the first round); returns
     (dist, converged, rounds)."""
     free = free | jnp.isfinite(seed)
-    return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds)
+    return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds, check_init=warm)
 
 
 def los_samples(cfg: Config) -> int:
@@ -336,8 +337,8 @@ def _one(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key
         warm = planned & ~moved & ~jnp.any(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
-        init_d = jnp.full(shape, jnp.inf, jnp.float32)
-    dist, converged, rounds = plan_distance(free, seed, init_d, cfg.wavefront_rounds)
+        warm, init_d = jnp.bool_(False), jnp.full(shape, jnp.inf, jnp.float32)
+    dist, converged, rounds = plan_distance(free, seed, init_d, cfg.wavefront_rounds, warm)
     # 7. percept
     agent_cell = grid_astar.world_to_cell(p, origin, cell)
     plan = grid_astar.select_w1(free, dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg))
@@ -365,15 +366,18 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     rows = (
         log_odds, origin, state.yaw, state.w1, state.dist, state.free, state.planned, state.rounds,
     )  # fmt: skip
+    # One drone after another (not vmap): each drone's lax.conds (window shift, convergence
+    # test of a warm start) and sweep rounds then cost only what that drone needs.
+    xs = (rows, moved, jnp.arange(m), pos, vel, keys)
     if rot is None:
-        new_rows, percepts, converged = jax.vmap(
-            lambda s, mv, i, p, v, k: _one(params, cfg, world, s, mv, i, p, v, pos, k)
-        )(rows, moved, jnp.arange(m), pos, vel, keys)
+        new_rows, percepts, converged = jax.lax.map(
+            lambda x: _one(params, cfg, world, *x[:5], pos, x[5]), xs
+        )
     else:
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
-        new_rows, percepts, converged = jax.vmap(
-            lambda s, mv, i, p, v, k, r: _one(params, cfg, world, s, mv, i, p, v, pos, k, r)
-        )(rows, moved, jnp.arange(m), pos, vel, keys, rot)
+        new_rows, percepts, converged = jax.lax.map(
+            lambda x: _one(params, cfg, world, *x[:5], pos, x[5], x[6]), (*xs, rot)
+        )
     return DepthMaps(*new_rows), percepts, jnp.all(converged)
 
 

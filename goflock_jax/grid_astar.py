@@ -197,14 +197,16 @@ def bellman_relax(d, free, seed):
     return jnp.where(free, jnp.minimum(jnp.minimum(d, seed), cand), INF)
 
 
-def sweep_to_fixed_point(free, seed, init, max_rounds: int):
+def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True):
     """Slab-sweep rounds from ``min(seed, init)`` until :func:`bellman_relax` changes nothing.
 
     free bool[X,Y,Z] (cells with a finite seed must already be free), seed f32[X,Y,Z],
     init f32[X,Y,Z]: +inf, or any field of achievable path lengths (e.g. a previous solution
-    whose paths are all still free), which makes the result exact as well. Returns
-    (dist, converged bool[], rounds int32[]: sweep rounds run, 0 when ``init`` already was the
-    solution).
+    whose paths are all still free), which makes the result exact as well. ``check_init``
+    (bool or bool[]): test ``min(seed, init)`` before the first round; pass False when it cannot
+    be the solution (a cold start), which saves one relaxation (under ``vmap`` a traced flag
+    saves nothing: both branches run). Returns (dist, converged bool[], rounds int32[]: sweep
+    rounds run, 0 when ``init`` already was the solution).
     """
     d0 = jnp.where(free, jnp.minimum(seed, init), INF)
     free_t = (jnp.transpose(free, (1, 0, 2)), jnp.transpose(free, (2, 0, 1)))
@@ -222,7 +224,12 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int):
         d, converged = checked(_sweep_round(d, free, free_t))
         return d, converged, rounds + 1
 
-    d, converged = checked(d0)
+    if check_init is True:
+        d, converged = checked(d0)
+    elif check_init is False:
+        d, converged = d0, jnp.bool_(False)
+    else:
+        d, converged = lax.cond(check_init, checked, lambda d: (d, jnp.bool_(False)), d0)
     return lax.while_loop(cond, body, (d, converged, jnp.int32(0)))
 
 
@@ -239,7 +246,9 @@ def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResu
     """
     seed = jnp.asarray(seed_cost, jnp.float32)
     free = jnp.asarray(free, bool) | jnp.isfinite(seed)
-    d, converged, rounds = sweep_to_fixed_point(free, seed, jnp.full(free.shape, INF), max_rounds)
+    d, converged, rounds = sweep_to_fixed_point(
+        free, seed, jnp.full(free.shape, INF), max_rounds, check_init=False
+    )
     return WavefrontResult(dist=d, converged=converged, rounds=rounds)
 
 

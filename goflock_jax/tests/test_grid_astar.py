@@ -158,6 +158,11 @@ def test_converged_flag_and_rounds():
     again = ga.sweep_to_fixed_point(f, s, full.dist, 64)
     assert bool(again[1]) and int(again[2]) == 0
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(full.dist))
+    # Without the test of the start (traced flag), one round runs and changes nothing.
+    for flag in (False, jnp.bool_(False)):
+        unchecked = ga.sweep_to_fixed_point(f, s, full.dist, 64, check_init=flag)
+        assert bool(unchecked[1]) and int(unchecked[2]) == 1
+        np.testing.assert_array_equal(np.asarray(unchecked[0]), np.asarray(full.dist))
     # Capped result is an upper bound of the exact one and wrong somewhere.
     capped = np.asarray(_from_seeds(f, s, max_rounds=2).dist)
     exact = np.asarray(full.dist)
