@@ -304,16 +304,14 @@ def move_window(cfg: Config, log_odds, origin, p):
     return log_odds, origin, move
 
 
-def _one(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key, body_rot=None):
-    """Update drone i, whose window ``move_window`` has already placed (``moved``: it moved
-    now): returns (new state row, Percept, converged). With ``body_rot`` f32[3,3] (a
-    rigid-body drone's body → world rotation) the camera is fixed to the body, tilt included,
-    instead of following the heading rule."""
+def _sense(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key, body_rot=None):
+    """Steps 1-5 and the planner's inputs for drone i, whose window ``move_window`` has already
+    placed (``moved``: it moved now): returns (log_odds, yaw, occupied, free, seed, init, warm).
+    With ``body_rot`` f32[3,3] (a rigid-body drone's body → world rotation) the camera is fixed
+    to the body, tilt included, instead of following the heading rule."""
     cell = cfg.grid_cell
-    shape = cfg.map_shape
     log_odds, origin, yaw, w1_prev, dist_prev, free_prev, planned, _ = state_i
     goal = world.goal.astype(jnp.float32)
-
     # 1. heading
     if body_rot is None:
         yaw = next_yaw(cfg, yaw, p, v, w1_prev, goal)
@@ -330,16 +328,27 @@ def _one(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key
     # 5. inflation
     delta = jax.lax.stop_gradient(params.delta)
     free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells)
-    # 6. plan
-    goal_cell = grid_astar.world_to_cell(goal, origin, cell)
-    seed = grid_astar.goal_seed(shape, goal_cell, free=free)
+    # planner inputs (6.)
+    seed = grid_astar.goal_seed(cfg.map_shape, grid_astar.world_to_cell(goal, origin, cell), free)
     if cfg.warm_start:
         warm = planned & ~moved & ~jnp.any(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
-        warm, init_d = jnp.bool_(False), jnp.full(shape, jnp.inf, jnp.float32)
+        warm, init_d = jnp.bool_(False), jnp.full(cfg.map_shape, jnp.inf, jnp.float32)
+    return log_odds, yaw, occupied, free, seed, init_d, warm
+
+
+def _plan(cfg: Config, world: World, origin, p, occupied, free, seed, init_d, warm):
+    """Steps 6-7 for one drone: returns (dist, rounds, converged, Percept)."""
     dist, converged, rounds = plan_distance(free, seed, init_d, cfg.wavefront_rounds, warm)
-    # 7. percept
+    return dist, rounds, converged, _percept(cfg, world, origin, p, occupied, free, dist)
+
+
+def _percept(cfg, world, origin, p, occupied, free, dist):
+    """Step 7 for one drone."""
+    cell = cfg.grid_cell
+    goal = world.goal.astype(jnp.float32)
+    goal_cell = grid_astar.world_to_cell(goal, origin, cell)
     agent_cell = grid_astar.world_to_cell(p, origin, cell)
     plan = grid_astar.select_w1(free, dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg))
     in_range = jnp.sum((goal - p) ** 2) <= cfg.camera.far**2
@@ -347,9 +356,7 @@ def _one(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key
     w1 = jnp.where(plan.goal_visible, goal, grid_astar.cell_to_world(plan.w1_cell, origin, cell))
     w2 = occ_lib.nearest_occupied(occupied, origin, cell, p).point
     seg = occ_lib.segment_nearest_occupied(occupied, origin, cell, p, w1, cfg.segment_samples)
-    percept = Percept(w1=w1, w2=w2, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
-    new_state = (log_odds, origin, yaw, w1, dist, free, jnp.bool_(True), rounds)
-    return jax.lax.stop_gradient((new_state, percept, converged))
+    return Percept(w1=w1, w2=w2, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
 
 
 def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel, key, rot=None):
@@ -366,19 +373,23 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     rows = (
         log_odds, origin, state.yaw, state.w1, state.dist, state.free, state.planned, state.rounds,
     )  # fmt: skip
-    # One drone after another (not vmap): each drone's lax.conds (window shift, convergence
-    # test of a warm start) and sweep rounds then cost only what that drone needs.
+    # Sensing (steps 1-5) vmapped over the drones: rendering, fusion and inflation are
+    # straight-line array work that vectorises well. Planning and the percept one drone after
+    # another (lax.map): each drone's sweep rounds (while_loop) and lax.conds then cost only what
+    # that drone needs, where vmap would run every drone for as many rounds as the slowest.
     xs = (rows, moved, jnp.arange(m), pos, vel, keys)
     if rot is None:
-        new_rows, percepts, converged = jax.lax.map(
-            lambda x: _one(params, cfg, world, *x[:5], pos, x[5]), xs
-        )
+        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:5], pos, x[5]))(*xs)
     else:
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
-        new_rows, percepts, converged = jax.lax.map(
-            lambda x: _one(params, cfg, world, *x[:5], pos, x[5], x[6]), (*xs, rot)
-        )
-    return DepthMaps(*new_rows), percepts, jnp.all(converged)
+        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:5], pos, x[5], x[6]))(*xs, rot)
+    log_odds, yaw, occupied, free, seed, init_d, warm = sensed
+    dist, rounds, converged, percepts = jax.lax.map(
+        lambda x: _plan(cfg, world, *x), (origin, pos, occupied, free, seed, init_d, warm)
+    )
+    planned = jnp.ones((m,), bool)
+    new_state = DepthMaps(log_odds, origin, yaw, percepts.w1, dist, free, planned, rounds)
+    return jax.lax.stop_gradient((new_state, percepts, jnp.all(converged)))
 
 
 def depth_images(cfg: Config, world: World, state: DepthMaps, pos, key=None) -> jax.Array:

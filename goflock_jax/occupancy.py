@@ -233,30 +233,38 @@ def inflate(occ, radius, cell: float | None = None, *, max_radius_cells: int | N
     # Offsets (i, j) of the disc; a traced radius is clamped to max_radius_cells.
     disc2 = (r_max * r_max if isinstance(r_cells, jax.core.Tracer) else r_cells**2) + 1e-3
     r2 = jnp.minimum(jnp.asarray(r_cells, jnp.float32) ** 2 + 1e-3, disc2)
-    nz = occ.shape[2]
-    # zrun[k][x, y, z] = any(occ[x, y, z-k : z+k+1])
-    cs = jnp.concatenate(
-        [jnp.zeros(occ.shape[:2] + (1,), jnp.int32), jnp.cumsum(occ.astype(jnp.int32), axis=2)],
-        axis=2,
-    )
-    z = np.arange(nz)
-    zrun = jnp.stack(
-        [
-            cs[:, :, np.minimum(z + k + 1, nz)] - cs[:, :, np.maximum(z - k, 0)] > 0
-            for k in range(r_max + 1)
-        ]
-    )
-    out = jnp.zeros_like(occ)
-    for i in range(-r_max, r_max + 1):
-        for j in range(-r_max, r_max + 1):
-            if i * i + j * j > disc2:
-                continue
-            rem = r2 - (i * i + j * j)
-            k = jnp.floor(jnp.sqrt(jnp.maximum(rem, 0.0))).astype(jnp.int32)
-            k = jnp.minimum(k, r_max)
-            col = jnp.where(rem >= 0, zrun[k], False)
-            out = out | _shift_xy(col, i, j)
-    return out
+
+    def dilate(occ):
+        nz = occ.shape[2]
+        # zrun[k][x, y, z] = any(occ[x, y, z-k : z+k+1])
+        cs = jnp.concatenate(
+            [jnp.zeros(occ.shape[:2] + (1,), jnp.int32), jnp.cumsum(occ.astype(jnp.int32), 2)],
+            axis=2,
+        )
+        z = np.arange(nz)
+        zrun = jnp.stack(
+            [
+                cs[:, :, np.minimum(z + k + 1, nz)] - cs[:, :, np.maximum(z - k, 0)] > 0
+                for k in range(r_max + 1)
+            ]
+        )
+        out = jnp.zeros_like(occ)
+        for i in range(-r_max, r_max + 1):
+            for j in range(-r_max, r_max + 1):
+                if i * i + j * j > disc2:
+                    continue
+                rem = r2 - (i * i + j * j)
+                k = jnp.floor(jnp.sqrt(jnp.maximum(rem, 0.0))).astype(jnp.int32)
+                k = jnp.minimum(k, r_max)
+                col = jnp.where(rem >= 0, zrun[k], False)
+                out = out | _shift_xy(col, i, j)
+        return out
+
+    if not isinstance(r_cells, jax.core.Tracer):
+        return dilate(occ)
+    # A traced radius below one cell leaves the centre offset only: the ball is the cell itself
+    # (e.g. δ = 0.99 cell, the depth backend's default), so skip the disc loop.
+    return jax.lax.cond(r2 < 1.0, lambda o: o, dilate, occ)
 
 
 # ---------------------------------------------------------------------------------------------

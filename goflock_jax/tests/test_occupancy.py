@@ -179,7 +179,7 @@ def test_recenter_shifts_by_whole_cells():
     np.testing.assert_array_equal(np.asarray(moved.log_odds), want)
 
 
-@pytest.mark.parametrize("radius_cells", [0.0, 1.0, 1.5, 2.0, 2.9, 3.0])
+@pytest.mark.parametrize("radius_cells", [0.0, 0.99, 1.0, 1.5, 2.0, 2.9, 3.0])
 def test_inflate_equals_scipy(radius_cells):
     rng = np.random.default_rng(int(radius_cells * 10))
     occ = rng.random((17, 13, 9)) < 0.02
@@ -190,7 +190,8 @@ def test_inflate_equals_scipy(radius_cells):
         struct[i + r, j + r, k + r] = True
     ref = scipy.ndimage.binary_dilation(occ, struct) if r else occ
     np.testing.assert_array_equal(np.asarray(oc.inflate(occ, radius_cells)), ref)
-    # Metres with a cell size, and a traced radius bounded by max_radius_cells.
+    # Metres with a cell size, and a traced radius bounded by max_radius_cells (below one cell:
+    # the lax.cond fast path).
     np.testing.assert_array_equal(np.asarray(oc.inflate(occ, radius_cells * 0.25, 0.25)), ref)
     traced = jax.jit(lambda o, d: oc.inflate(o, d, 0.25, max_radius_cells=4))
     np.testing.assert_array_equal(np.asarray(traced(occ, radius_cells * 0.25)), ref)
