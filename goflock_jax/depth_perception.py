@@ -354,9 +354,13 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     in_range = jnp.sum((goal - p) ** 2) <= cfg.camera.far**2
     goal_visible = plan.goal_visible & in_range
     w1 = jnp.where(plan.goal_visible, goal, grid_astar.cell_to_world(plan.w1_cell, origin, cell))
-    w2 = occ_lib.nearest_occupied(occupied, origin, cell, p).point
-    seg = occ_lib.segment_nearest_occupied(occupied, origin, cell, p, w1, cfg.segment_samples)
-    return Percept(w1=w1, w2=w2, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
+    # Trees fill ~200 of the 1 600 columns of a default window: search those when they are at
+    # most a quarter (occupancy.nearest_and_segment; the same answer either way).
+    max_columns = cfg.map_shape[0] * cfg.map_shape[1] // 4
+    near, seg = occ_lib.nearest_and_segment(
+        occupied, origin, cell, p, w1, cfg.segment_samples, max_columns=max_columns
+    )
+    return Percept(w1=w1, w2=near.point, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
 
 
 def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel, key, rot=None):

@@ -412,6 +412,35 @@ def descend_path(dist, start, n_steps: int):
 # Waypoint w1
 
 
+LOS_CHUNK = 4  # path cells tested for line of sight per step of _first_hidden's loop
+
+
+def _first_hidden(los, pathf):
+    """Index of the first path cell (rows of ``pathf`` f32[n,3]) that ``los`` does not see, n if
+    it sees them all: the length of the visible prefix.
+
+    A descent path stops for good once it stops (``descend_path``): its first L cells are the
+    distinct ones and the rest repeat cell L-1, with the same visibility. So only cells < L are
+    tested, ``LOS_CHUNK`` at a time, until one is hidden: typically a chunk or two instead of all
+    n (the same answer as testing every cell).
+    """
+    n = pathf.shape[0]
+    n_distinct = 1 + jnp.sum(jnp.any(pathf[1:] != pathf[:-1], axis=-1))
+    lanes = jnp.arange(LOS_CHUNK)
+
+    def cond(state):
+        chunk, first = state
+        return (first == n) & (chunk * LOS_CHUNK < n_distinct)
+
+    def body(state):
+        chunk, _ = state
+        i = chunk * LOS_CHUNK + lanes
+        vis = jax.vmap(los)(pathf[jnp.minimum(i, n_distinct - 1)])
+        return chunk + 1, jnp.min(jnp.where(~vis & (i < n_distinct), i, n))
+
+    return lax.while_loop(cond, body, (jnp.int32(0), jnp.int32(n)))[1]
+
+
 def select_w1(
     free,
     dist,
@@ -450,9 +479,7 @@ def select_w1(
     goal_visible = _inside(free.shape, goal) & los(goal)
     path = descend_path(dist, start, n_steps)
     pathf = path.astype(jnp.float32)
-    vis = jax.vmap(los)(pathf)
-    prefix = jnp.cumprod(vis.astype(jnp.int32)) > 0
-    k = jnp.maximum(jnp.sum(prefix) - 1, 1)
+    k = jnp.maximum(_first_hidden(los, pathf) - 1, 1)
     end = path[-1]
     path_found = jnp.isfinite(dist[end[0], end[1], end[2]])
     w1 = jnp.where(goal_visible | ~path_found, goal, pathf[k])

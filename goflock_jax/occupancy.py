@@ -283,14 +283,6 @@ def _axis_terms(q, origin, cell, shape, surface: bool):
     return out
 
 
-def _voxel_d2(occ, origin, cell, q, surface: bool):
-    """Squared distance [X,Y,Z] from the nearest of the points q [n,3] to each occupied voxel
-    (+inf for free voxels), as a broadcast sum of per-axis terms (cheap, fuses)."""
-    gx, gy, gz = _axis_terms(q, origin, cell, occ.shape, surface)
-    d2 = gx[:, None, None, :] + gy[None, :, None, :] + gz[None, None, :, :]
-    return jnp.where(occ, jnp.min(d2, axis=-1), jnp.inf)
-
-
 def _first_argmin(x):
     """``jnp.argmin`` (first flat index of the minimum) of x f32[X, ...], by rows: the first
     row holding the minimum, then the first minimum in that row. Same index; several times
@@ -300,25 +292,75 @@ def _first_argmin(x):
     return i * rows.shape[1] + jnp.argmin(rows[i])
 
 
+def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None):
+    """Flat indices (v_first, v_any) of the occupied voxel nearest q[0] and of the one nearest
+    any row of q f32[n,3] (ties: the lowest flat index; meaningless when nothing is occupied).
+
+    Squared distances are broadcast sums of per-axis terms, over the whole window, or, when
+    ``max_columns`` is given and at most that many (x, y) columns hold an occupied voxel, over
+    those columns only (listed in flat order, so the same voxel wins the same ties, and each
+    distance is the same float sum: the same answer for a fraction of the work; a forest
+    window has ~200 of 1 600 such columns).
+    """
+    gx, gy, gz = _axis_terms(q, origin, cell, occ.shape, surface)
+    nx, ny, nz = occ.shape
+
+    def nearest(d2_of, occ_mask):  # d2_of(n) -> [..., n] for the first n samples
+        # Two sums, not one shared [A, Z, n] array: each reduction then fuses with its sum.
+        d_first = jnp.where(occ_mask, d2_of(1)[..., 0], jnp.inf)
+        d_any = jnp.where(occ_mask, jnp.min(d2_of(q.shape[0]), axis=-1), jnp.inf)
+        return _first_argmin(d_first), _first_argmin(d_any)
+
+    def whole(_):
+        def d2_of(n):
+            return gx[:, None, None, :n] + gy[None, :, None, :n] + gz[None, None, :, :n]
+
+        return nearest(d2_of, occ)
+
+    if max_columns is None or max_columns >= nx * ny:
+        return whole(None)
+    count = jnp.cumsum(jnp.any(occ, axis=-1).reshape(-1).astype(jnp.int32))
+
+    def listed(_):
+        # j-th occupied column = first flat column whose running count reaches j + 1.
+        rank = jnp.arange(max_columns)
+        cols = jnp.minimum(jnp.searchsorted(count, rank + 1, method="scan"), nx * ny - 1)
+        cx, cy = cols // ny, cols % ny
+
+        def d2_of(n):
+            return (gx[cx, :n] + gy[cy, :n])[:, None, :] + gz[None, :, :n]
+
+        mask = occ.reshape(nx * ny, nz)[cols] & (rank < count[-1])[:, None]
+        return tuple(cols[v // nz] * nz + v % nz for v in nearest(d2_of, mask))
+
+    return jax.lax.cond(count[-1] <= max_columns, listed, whole, None)
+
+
 def _voxel_lo(v, shape, origin, cell):
     idx = jnp.stack(jnp.unravel_index(v, shape)).astype(jnp.float32)
     return origin + idx * cell
 
 
-def nearest_occupied(occ, origin, cell: float, p, surface: bool = True) -> Nearest:
-    """Occupied point nearest ``p`` f32[3] and its distance (see module docstring)."""
-    occ = jnp.asarray(occ, bool)
-    origin = jnp.asarray(origin, jnp.float32)
-    p = jnp.asarray(p, jnp.float32)
-    d2 = _voxel_d2(occ, origin, cell, p[None], surface)
-    v = _first_argmin(d2)
-    any_occ = jnp.isfinite(d2.reshape(-1)[v])
+def _nearest_point(occ, origin, cell, p, v, surface: bool) -> Nearest:
     lo = _voxel_lo(v, occ.shape, origin, cell)
     pt = jnp.clip(p, lo, lo + cell) if surface else lo + 0.5 * cell
+    any_occ = jnp.any(occ)
     far_pt = p + jnp.array([FAR, 0.0, 0.0], jnp.float32)
     return Nearest(
         jnp.where(any_occ, pt, far_pt), jnp.where(any_occ, jnp.sqrt(jnp.sum((p - pt) ** 2)), FAR)
     )
+
+
+def nearest_occupied(
+    occ, origin, cell: float, p, surface: bool = True, max_columns: int | None = None
+) -> Nearest:
+    """Occupied point nearest ``p`` f32[3] and its distance (see module docstring).
+    ``max_columns``: see :func:`nearest_and_segment`."""
+    occ = jnp.asarray(occ, bool)
+    origin = jnp.asarray(origin, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    v, _ = _nearest_voxels(occ, origin, cell, p[None], surface, max_columns)
+    return _nearest_point(occ, origin, cell, p, v, surface)
 
 
 def _project_on_segment(x, a, b):
@@ -328,8 +370,9 @@ def _project_on_segment(x, a, b):
 
 
 def segment_nearest_occupied(
-    occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True
-) -> SegmentNearest:
+    occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
+    max_columns: int | None = None,
+) -> SegmentNearest:  # fmt: skip
     """Occupied point w3 nearest the segment a→b, the point w4 of the segment nearest w3, and
     their distance.
 
@@ -338,7 +381,21 @@ def segment_nearest_occupied(
     the segment and (``surface=True``) w3 is re-clamped to the chosen cube once more. ``dist``
     is therefore never above the sampled distance and exceeds the exact one by at most half the
     sample spacing. ``surface=False``: voxels are their centres (chosen on the samples, then
-    projected exactly).
+    projected exactly). ``max_columns``: see :func:`nearest_and_segment`.
+    """
+    return nearest_and_segment(occ, origin, cell, a, b, n_samples, surface, max_columns)[1]
+
+
+def nearest_and_segment(
+    occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
+    max_columns: int | None = None,
+) -> tuple[Nearest, SegmentNearest]:  # fmt: skip
+    """``(nearest_occupied(occ, origin, cell, a), segment_nearest_occupied(..., a, b, ...))`` in
+    one pass over the map (the segment's first sample is ``a``).
+
+    ``max_columns`` (static int or None): search only the (x, y) columns holding an occupied
+    voxel when there are at most that many (the same result, cheaper on sparse maps), else the
+    whole window.
     """
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
@@ -346,9 +403,8 @@ def segment_nearest_occupied(
     b = jnp.asarray(b, jnp.float32)
     s = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32) if n_samples > 1 else jnp.zeros(1)
     q = a + s[:, None] * (b - a)  # [n,3]
-    d2v = _voxel_d2(occ, origin, cell, q, surface)
-    v = _first_argmin(d2v)
-    any_occ = jnp.isfinite(d2v.reshape(-1)[v])
+    v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns)
+    any_occ = jnp.any(occ)
     lo_v = _voxel_lo(v, occ.shape, origin, cell)
     hi_v = lo_v + cell
     near_v = jnp.clip(q, lo_v, hi_v) if surface else jnp.broadcast_to(lo_v + 0.5 * cell, q.shape)
@@ -362,8 +418,9 @@ def segment_nearest_occupied(
     w4 = _project_on_segment(w3, a, b)
     dist = jnp.sqrt(jnp.sum((w3 - w4) ** 2))
     far = jnp.array([FAR, 0.0, 0.0], jnp.float32)
-    return SegmentNearest(
+    segment = SegmentNearest(
         jnp.where(any_occ, w3, a + far),
         jnp.where(any_occ, w4, a),
         jnp.where(any_occ, dist, FAR),
     )
+    return _nearest_point(occ, origin, cell, a, v_a, surface), segment

@@ -396,6 +396,28 @@ def test_select_w1_random_in_los():
             assert dist[tuple(w1.astype(int))] < dist[tuple(np.floor(agent + 0.5).astype(int))]
 
 
+def test_select_w1_is_the_farthest_cell_of_the_visible_prefix():
+    """w1 = path[max(j - 1, 1)], j the first path cell the agent does not see (NumPy line of
+    sight on every path cell): the early-exit chunked search gives the same cell."""
+    rng = np.random.default_rng(8)
+    shape, n_los = (24, 24, 6), 64
+    depths = []
+    for _ in range(30):
+        free = _random_free(rng, shape, 0.12)
+        agent = rng.uniform(0, np.array(shape) - 1).astype(np.float32)
+        goal = np.array([30.0, rng.uniform(0, 23), 2.0], np.float32)  # beyond the window
+        free[tuple(np.floor(agent + 0.5).astype(int))] = True
+        res, _ = _plan(free, agent, goal, n_steps=40, n_los=n_los)
+        if not bool(res.found):
+            continue
+        path = np.asarray(res.path).astype(np.float32)
+        vis = [_los_ref(free, agent, c, n_los) for c in path]
+        j = vis.index(False) if False in vis else len(vis)
+        depths.append(j)
+        np.testing.assert_array_equal(np.asarray(res.w1_cell), path[max(j - 1, 1)])
+    assert len(depths) > 20 and min(depths) < ga.LOS_CHUNK < max(depths)  # both loop exits
+
+
 def test_select_w1_inside_inflation_and_not_found():
     free = _wall_world()
     agent, goal = np.array([10.2, 5.0, 1.0]), np.array([16.0, 2.0, 1.0])  # inside the wall

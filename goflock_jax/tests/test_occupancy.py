@@ -221,38 +221,51 @@ def np_dist_many(occ, origin, cell, q, surface):
     return np.linalg.norm(q[:, None] - pt, axis=-1).min(axis=1)
 
 
+# max_columns: None = whole window; 40 >= the ~20 occupied columns of these maps = listed
+# columns; 5 = too few, falls back to the whole window.
+@pytest.mark.parametrize("max_columns", [None, 40, 5])
 @pytest.mark.parametrize("surface", [True, False])
-def test_nearest_occupied_equals_brute_force(surface):
+def test_nearest_occupied_equals_brute_force(surface, max_columns):
     rng = np.random.default_rng(1)
     shape, cell, origin = (12, 10, 6), 0.5, np.array([-1.0, -2.0, 0.0])
     occ = rng.random(shape) < 0.03
-    f = jax.jit(oc.nearest_occupied, static_argnums=(2, 4))
+    assert 5 < np.any(occ, -1).sum() <= 40
+    f = jax.jit(
+        lambda o, org, p, s: oc.nearest_occupied(o, org, cell, p, s, max_columns),
+        static_argnums=3,
+    )
     for p in rng.uniform([-2, -3, -1], [7, 4, 4], (20, 3)):
         want_pt, want_d = np_nearest(occ, origin, cell, p, surface)
-        pt, d = f(occ, origin.astype(np.float32), cell, p.astype(np.float32), surface)
+        pt, d = f(occ, origin.astype(np.float32), p.astype(np.float32), surface)
         assert float(d) == pytest.approx(want_d, abs=1e-5)
         np.testing.assert_allclose(np.asarray(pt), want_pt, atol=1e-5)
     # Inside an occupied voxel (surface mode): distance 0, point = p.
     i = np.argwhere(occ)[0]
     p = origin + (i + 0.3) * cell
     if surface:
-        pt, d = f(occ, origin, cell, p, True)
+        pt, d = f(occ, origin, p, True)
         assert float(d) == 0.0
         np.testing.assert_allclose(np.asarray(pt), p, atol=1e-6)
     # Empty map: far placeholder.
-    pt, d = f(np.zeros(shape, bool), origin, cell, p, surface)
+    pt, d = f(np.zeros(shape, bool), origin, p, surface)
     assert float(d) == oc.FAR and np.asarray(pt)[0] > 1e5
 
 
-def test_segment_nearest_occupied():
+@pytest.mark.parametrize("max_columns", [None, 40, 5])
+def test_segment_nearest_occupied(max_columns):
     rng = np.random.default_rng(2)
     shape, cell, origin = (12, 10, 6), 0.5, np.array([-1.0, -2.0, 0.0])
     occ = rng.random(shape) < 0.03
-    f = jax.jit(oc.segment_nearest_occupied, static_argnums=(2, 5, 6))
+    assert 5 < np.any(occ, -1).sum() <= 40
+    f = jax.jit(
+        lambda o, org, a, b, n, s: oc.segment_nearest_occupied(o, org, cell, a, b, n, s,
+                                                               max_columns),
+        static_argnums=(4, 5),
+    )  # fmt: skip
     n = 16
     for a, b in rng.uniform([-2, -3, -1], [7, 4, 4], (10, 2, 3)):
         for surface in (True, False):
-            w3, w4, d = (np.asarray(x) for x in f(occ, origin, cell, a, b, n, surface))
+            w3, w4, d = (np.asarray(x) for x in f(occ, origin, a, b, n, surface))
             samples = a + np.linspace(0, 1, n)[:, None] * (b - a)
             sampled = min(np_nearest(occ, origin, cell, q, surface)[1] for q in samples)
             dense = a + np.linspace(0, 1, 1001)[:, None] * (b - a)
@@ -267,8 +280,25 @@ def test_segment_nearest_occupied():
             assert abs(np.linalg.norm(w3 - w4) - d) < 1e-5
             _, d_w3 = np_nearest(occ, origin, cell, w3, surface)
             assert d_w3 < 1e-4
-    w3, w4, d = f(np.zeros(shape, bool), origin, cell, a, b, n, True)
+    w3, w4, d = f(np.zeros(shape, bool), origin, a, b, n, True)
     assert float(d) == oc.FAR
+
+
+def test_listed_columns_pick_the_same_voxels_as_the_whole_window():
+    """Ties included: a lattice of equidistant voxels, queried from symmetric points."""
+    shape, cell, origin = (10, 8, 6), 0.5, np.zeros(3, np.float32)
+    occ = np.zeros(shape, bool)
+    occ[2::4, 1::3, 1::2] = True  # many voxels at equal distances from lattice-aligned points
+    f = jax.jit(
+        lambda a, b, m: oc.nearest_and_segment(occ, origin, cell, a, b, 9, True, m),
+        static_argnums=2,
+    )
+    rng = np.random.default_rng(3)
+    points = np.concatenate([rng.uniform(-1, 5, (20, 2, 3)), np.full((1, 2, 3), 1.5)])
+    for a, b in points.astype(np.float32):
+        whole, listed = f(a, b, None), f(a, b, 30)
+        for x, y in zip(jax.tree.leaves(whole), jax.tree.leaves(listed), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_vmap_over_drones():
