@@ -102,8 +102,14 @@ def _believed(cfg: Config, pos: jax.Array, key: jax.Array) -> jax.Array:
     return pos + cfg.pos_noise_std * jax.random.normal(key, pos.shape, pos.dtype)
 
 
-def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry):
-    """One perception period: refresh Percepts, then ``perception_period`` navigation ticks."""
+def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, may_be_done=True):
+    """One perception period: refresh Percepts, then ``perception_period`` navigation ticks.
+
+    ``may_be_done`` (static): the scenario may have ended before this period (``rollout_scan``
+    runs every period), so the perception state must stay frozen. ``rollout``'s while loop
+    runs no period of an ended scenario (under ``vmap`` too: a batched while loop keeps the
+    carry of the rows whose condition is false), which saves a select over every drone's maps.
+    """
     period_key = jax.random.fold_in(key, k)
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
@@ -111,8 +117,13 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry):
         params, cfg, world, carry.perception, _believed(cfg, carry.body.pos, k_pose),
         carry.body.vel, k_sense, getattr(carry.body, "rot", None),
     )  # fmt: skip
-    sensed = replace(carry, perception=pstate, converged=carry.converged & converged)
-    carry = _freeze(carry.done, carry, sensed)
+    converged = carry.converged & converged
+    if may_be_done:
+        pstate, converged = _freeze(
+            carry.done, (carry.perception, carry.converged), (pstate, converged)
+        )
+    # The ticks carry no perception state: it is reattached once, after them.
+    carry = replace(carry, perception=None, converged=converged)
     dynamics = make_dynamics(cfg)
 
     def tick(c: _Carry, t):
@@ -136,7 +147,8 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry):
         )  # fmt: skip
         return new, record
 
-    return jax.lax.scan(tick, carry, jnp.arange(cfg.perception_period))
+    carry, records = jax.lax.scan(tick, carry, jnp.arange(cfg.perception_period))
+    return replace(carry, perception=pstate), records
 
 
 def _freeze(done, old, new):
@@ -179,7 +191,7 @@ def rollout(
 
     def body(state):
         k, carry, bufs = state
-        carry, rec = _period(params, cfg, world, key, k, carry)
+        carry, rec = _period(params, cfg, world, key, k, carry, may_be_done=False)
         bufs = jax.tree_util.tree_map(lambda b, r: b.at[k].set(r), bufs, rec)
         return k + 1, carry, bufs
 
