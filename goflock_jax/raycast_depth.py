@@ -161,13 +161,18 @@ def _rotate(v, rotation):
 # ---------------------------------------------------------------------------------------------
 # Generic primitives
 
+# Which parts of the generic form a primitive uses (the level camera's loops specialise on it).
+KIND_BOX = 0  # three slabs, no quadric
+KIND_CYLINDER = 1  # a z slab and a horizontal quadric (x and y slabs infinite, w_z = 0)
+KIND_QUADRIC = 2  # the quadric alone (ellipsoids, drone spheres)
+
 
 def _generic_primitives(world: World):
     """All of the world's primitives in generic form, concatenated boxes | cylinders | ellipsoids.
 
     Returns a dict of arrays with leading axis N: centre c[3], yaw cos/sin, inverse scale s[3],
     slab half sizes h[3] (scaled coordinates, inf = no slab), quadric weights w[3], bounding
-    radius rad, mask.
+    radius rad, mask, kind (``KIND_BOX`` / ``KIND_CYLINDER`` / ``KIND_QUADRIC``).
     """
     f32 = jnp.float32
     nb, nc, ne = world.box_mask.shape[0], world.cyl_mask.shape[0], world.ell_mask.shape[0]
@@ -184,6 +189,7 @@ def _generic_primitives(world: World):
         w=jnp.zeros((nb, 3), f32),
         rad=jnp.linalg.norm(box_h, axis=-1),
         mask=world.box_mask.astype(bool),
+        kind=jnp.full((nb,), KIND_BOX, jnp.int32),
     )
 
     zlo, zhi = world.cyl_z[:, 0].astype(f32), world.cyl_z[:, 1].astype(f32)
@@ -198,6 +204,7 @@ def _generic_primitives(world: World):
         w=jnp.tile(jnp.array([1.0, 1.0, 0.0], f32), (nc, 1)),
         rad=jnp.sqrt(r**2 + hh**2),
         mask=world.cyl_mask.astype(bool),
+        kind=jnp.full((nc,), KIND_CYLINDER, jnp.int32),
     )
 
     radii = world.ell_radii.astype(f32)
@@ -210,6 +217,7 @@ def _generic_primitives(world: World):
         w=jnp.ones((ne, 3), f32),
         rad=jnp.max(radii, axis=-1),
         mask=world.ell_mask.astype(bool),
+        kind=jnp.full((ne,), KIND_QUADRIC, jnp.int32),
     )
     return {k: jnp.concatenate([box[k], cyl[k], ell[k]], axis=0) for k in box}
 
@@ -227,6 +235,7 @@ def _sphere_primitives(centers, radius, mask):
         w=jnp.ones((k, 3), f32),
         rad=r,
         mask=jnp.ones((k,), bool) if mask is None else mask.astype(bool),
+        kind=jnp.full((k,), KIND_QUADRIC, jnp.int32),
     )
 
 
@@ -259,6 +268,28 @@ def _valid_first(prims):
     count int32[]: loops over primitives then stop at the count."""
     order = jnp.argsort(~prims["mask"], stable=True)
     return {k: v[order] for k, v in prims.items()}, jnp.sum(prims["mask"], dtype=jnp.int32)
+
+
+def _loop_by_kind(prims, kernels, init):
+    """``_loop_primitives`` with one ``hit_t`` per kind: ``kernels[k]`` intersects the
+    masked-in primitives of kind k (they are sorted by kind, each kind's loop stops after its
+    last one)."""
+    n_kinds = len(kernels)
+    key = jnp.where(prims["mask"], prims["kind"], n_kinds)
+    order = jnp.argsort(key, stable=True)
+    prims = {name: v[order] for name, v in prims.items()}
+    t, start = init, jnp.int32(0)
+    for kind, hit_t in enumerate(kernels):
+        end = start + jnp.sum(key == kind, dtype=jnp.int32)
+
+        def body(state, hit_t=hit_t):
+            k, tmin = state
+            one = {name: v[k] for name, v in prims.items()}
+            return k + 1, jnp.minimum(tmin, hit_t(one))
+
+        t = jax.lax.while_loop(lambda st, end=end: st[0] < end, body, (start, t))[1]
+        start = end
+    return t
 
 
 def _loop_primitives(prims, hit_t, init):
@@ -309,10 +340,8 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
     ex = cos_yaw - sin_yaw * y_col  # world direction, per column [W]
     ey = sin_yaw + cos_yaw * y_col
 
-    def hit_t(one):
-        cos, sin, (sx, sy_, sz), (hx, hy, hz), (wx, wy, wz) = (
-            one["cos"], one["sin"], one["s"], one["h"], one["w"]
-        )  # fmt: skip
+    def local(one):
+        cos, sin, (sx, sy_, sz) = one["cos"], one["sin"], one["s"]
         rel = origin - one["c"]
         ox = (cos * rel[0] + sin * rel[1]) * sx
         oy = (-sin * rel[0] + cos * rel[1]) * sy_
@@ -320,10 +349,28 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
         dx = ((cos * ex + sin * ey) * sx)[None, :]  # [1,W]
         dy = ((-sin * ex + cos * ey) * sy_)[None, :]
         dz = (z_row * sz)[:, None]  # [H,1]
-        return _local_hit_t((ox, oy, oz), (dx, dy, dz), (hx, hy, hz), (wx, wy, wz))
+        return (ox, oy, oz), (dx, dy, dz), tuple(one["h"]), tuple(one["w"])
+
+    def generic(one):
+        return _local_hit_t(*local(one))
+
+    # The same floats as `generic` for the kind, with the parts that cannot matter left out: a
+    # cylinder's infinite x/y slabs are (-inf, inf) and its quadric ignores z (w_z = 0, so the
+    # z terms add exact zeros): quadric per column, z slab per row. A quadric-only primitive
+    # has no finite slab.
+    def cylinder(one):
+        (ox, oy, oz), (dx, dy, dz), h, w = local(one)
+        q_hit, lo, hi = _quadric_interval((ox, oy, oz), (dx, dy, 0.0), w)  # [1,W]
+        z0, z1 = _slab(oz, dz, h[2])  # [H,1]
+        return _first_hit(q_hit, jnp.maximum(z0, lo), jnp.minimum(z1, hi))
+
+    def quadric(one):
+        o, d, _, w = local(one)
+        return _first_hit(*_quadric_interval(o, d, w))
 
     init = jnp.full((camera.height, camera.width), jnp.inf, jnp.float32)
-    return _loop_primitives(prims, hit_t, init)
+    kernels = {KIND_BOX: generic, KIND_CYLINDER: cylinder, KIND_QUADRIC: quadric}
+    return _loop_by_kind(prims, [kernels[k] for k in range(len(kernels))], init)
 
 
 def _intersect_block(prims, origin, dirs):
@@ -359,17 +406,10 @@ def _slab(o, d, h):
     return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
 
 
-def _local_hit_t(o, d, h, w):
-    """First hit parameter t >= 0 (+inf: none) of rays o + t d in a primitive's local frame
-    (tuples of broadcastable per-axis arrays): intersection of the slabs |x_i| <= h_i and the
-    quadric sum w_i x_i^2 <= 1 (boxes: w = 0, always inside). A ray starting inside reports
-    where it leaves."""
+def _quadric_interval(o, d, w):
+    """(hit bool, t_lo, t_hi) of rays o + t d inside the quadric sum w_i x_i^2 <= 1 (tuples
+    of broadcastable per-axis arrays; w = 0: everywhere, an infinite interval)."""
     (ox, oy, oz), (dx, dy, dz), (wx, wy, wz) = o, d, w
-    ax0, ax1 = _slab(ox, dx, h[0])
-    ay0, ay1 = _slab(oy, dy, h[1])
-    az0, az1 = _slab(oz, dz, h[2])
-    s0 = jnp.maximum(jnp.maximum(ax0, ay0), az0)
-    s1 = jnp.minimum(jnp.minimum(ax1, ay1), az1)
     a = wx * dx * dx + wy * dy * dy + wz * dz * dz
     b = wx * ox * dx + wy * oy * dy + wz * oz * dz
     c = wx * ox * ox + wy * oy * oy + wz * oz * oz - 1.0
@@ -384,10 +424,30 @@ def _local_hit_t(o, d, h, w):
     ta = q / a_safe
     tb = jnp.where(q_ok, c / jnp.where(q_ok, q, 1.0), ta)
     q_hit = jnp.where(a_ok, disc >= 0, c <= 0)
-    t0 = jnp.maximum(s0, jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf))
-    t1 = jnp.minimum(s1, jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf))
+    lo = jnp.where(a_ok, jnp.minimum(ta, tb), -jnp.inf)
+    hi = jnp.where(a_ok, jnp.maximum(ta, tb), jnp.inf)
+    return q_hit, lo, hi
+
+
+def _first_hit(q_hit, t0, t1):
+    """First t >= 0 of the interval [t0, t1] (+inf: empty, behind, or no quadric hit)."""
     hit = q_hit & (t0 <= t1) & (t1 >= 0)
     return jnp.where(hit, jnp.where(t0 >= 0, t0, t1), jnp.inf)
+
+
+def _local_hit_t(o, d, h, w):
+    """First hit parameter t >= 0 (+inf: none) of rays o + t d in a primitive's local frame
+    (tuples of broadcastable per-axis arrays): intersection of the slabs |x_i| <= h_i and the
+    quadric sum w_i x_i^2 <= 1 (boxes: w = 0, always inside). A ray starting inside reports
+    where it leaves."""
+    (ox, oy, oz), (dx, dy, dz) = o, d
+    ax0, ax1 = _slab(ox, dx, h[0])
+    ay0, ay1 = _slab(oy, dy, h[1])
+    az0, az1 = _slab(oz, dz, h[2])
+    s0 = jnp.maximum(jnp.maximum(ax0, ay0), az0)
+    s1 = jnp.minimum(jnp.minimum(ax1, ay1), az1)
+    q_hit, lo, hi = _quadric_interval(o, d, w)
+    return _first_hit(q_hit, jnp.maximum(s0, lo), jnp.minimum(s1, hi))
 
 
 def _z_image(t_flat, camera: Camera, valid_range=True):
