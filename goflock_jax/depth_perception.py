@@ -50,7 +50,8 @@ noise" below). Per drone, one update does:
    cube-to-cube distance is ``cell * |max(|o| - 1, 0)|`` for a cell offset o, so the
    structuring element is the 3x3x3 cube dilated by the ball of radius δ / cell (strictly
    inside; ``occupancy.inflate`` with a radius shortened by 0.01 cell). At δ = cell = 0.5 m it
-   is exactly the 26-neighbourhood. Every point of a free cell keeps at least δ clearance from
+   is exactly the 26-neighbourhood (the ball is the cell itself: a ``lax.cond`` skips the disc
+   loop). Every point of a free cell keeps at least δ clearance from
    every point of every occupied cube, hence from the seen surface. δ is
    ``stop_gradient(params.delta)``, clamped to ``inflate_max_cells`` (2) cells (static bound of
    the traced radius; 1 m at 0.5 m cells).
@@ -66,14 +67,20 @@ noise" below). Per drone, one update does:
    (``grid_astar.sweep_to_fixed_point``), so an unchanged map costs no sweep at all. Rounds
    are capped at ``wavefront_rounds``; ``planner_converged`` is False if a cap was hit.
 7. **Percept**: w1 by ``grid_astar.select_w1`` (farthest descent-path cell in line of sight),
-   w2 by ``occupancy.nearest_occupied`` and w3/w4 by ``occupancy.segment_nearest_occupied``
-   on the raw (not inflated) occupied cubes, as the known mode uses the exact surfaces.
+   w2 and w3/w4 by ``occupancy.nearest_and_segment`` (one pass; over the occupied columns
+   only while they are at most a quarter of the window's) on the raw (not inflated) occupied
+   cubes, as the known mode uses the exact surfaces.
    **Goal visibility**: the goal is inside the window, within the camera's range ``far`` of the
    drone and the segment to it is free on the inflated map. Unknown cells count as free for
    planning, so line of sight alone would call a goal 30 m away behind unseen trees "visible";
    requiring the range means the drone only claims what its camera could have checked. Beyond
    range the drone follows w1, which in open space lies on the straight line to the goal at the
    window's edge, so nothing is lost. Everything returned is ``stop_gradient``-ed.
+
+Loops over the drones: steps 1 and 3-5 are ``vmap``-ed (straight-line array work that
+vectorises), the window shift (2) and steps 6-7 run one drone after another (``lax.map``), so
+each drone's ``lax.cond``s and sweep rounds cost only what that drone needs (under ``vmap``
+every drone would pay for the slowest). Either way gives the same numbers.
 
 Pose noise (``Config.pos_noise_std``) is applied by ``sim`` before the backend sees ``pos``: the
 image is rendered from and fused at the same believed pose, so the map stays registered to the

@@ -26,7 +26,9 @@ Unknown voxels are treated as free for planning: ``occupied`` is ``log_odds > th
 threshold 0 by default.
 
 Queries work on a boolean occupancy array (usually ``inflate(occupied(grid), delta, cell)``) and
-are brute force over the window (cost = number of voxels, no data-dependent shapes). With
+are brute force over the window (cost = number of voxels, no data-dependent shapes), or with
+``max_columns`` over the (x, y) columns that hold an occupied voxel when there are at most that
+many (the same answer; a ``lax.cond`` picks, so it pays outside ``vmap``). With
 ``surface=True`` (default) an occupied voxel is its cube and distances are exact distances to the
 union of occupied cubes (0 inside one); with ``surface=False`` voxels are their centre points.
 When nothing is occupied the returned point is ``FAR`` metres away along +x and the distance is

@@ -25,7 +25,10 @@ only turns about z): with the rays scaled to camera-frame x = 1 the ray paramete
 and a pixel's horizontal direction depends on its column only, its vertical one on its row only;
 the slab and quadric terms are then computed per column and per row and combined per pixel (the
 same test, ~4x less work; tested against ``mj_ray``). Primitives are intersected one at a time
-in a loop that stops after the last one that survived culling.
+in a loop that stops after the last one that survived culling; the level path runs one such
+loop per kind (``KIND_*``) with the parts a kind cannot use left out (a cylinder's quadric per
+column and its z slab per row, no slabs for ellipsoids and spheres): the same floats as the
+generic test, ~30 % less render time in a forest.
 
 Culling: only the ``Camera.max_primitives`` primitives nearest the camera (distance to the
 primitive's bounding sphere; all types together, one ``lax.top_k``) are intersected, so the cost
@@ -263,17 +266,10 @@ def _cull(prims, camera: Camera, position, rotation):
     return sel
 
 
-def _valid_first(prims):
-    """The primitives reordered so that the masked-in ones come first (stable), and their
-    count int32[]: loops over primitives then stop at the count."""
-    order = jnp.argsort(~prims["mask"], stable=True)
-    return {k: v[order] for k, v in prims.items()}, jnp.sum(prims["mask"], dtype=jnp.int32)
-
-
 def _loop_by_kind(prims, kernels, init):
-    """``_loop_primitives`` with one ``hit_t`` per kind: ``kernels[k]`` intersects the
-    masked-in primitives of kind k (they are sorted by kind, each kind's loop stops after its
-    last one)."""
+    """Running minimum of ``kernels[kind](one primitive) -> f32[...]`` over the masked-in
+    primitives, one at a time (the per-pixel working set stays in cache); they are sorted by
+    kind and each kind's loop stops after its last one."""
     n_kinds = len(kernels)
     key = jnp.where(prims["mask"], prims["kind"], n_kinds)
     order = jnp.argsort(key, stable=True)
@@ -293,16 +289,8 @@ def _loop_by_kind(prims, kernels, init):
 
 
 def _loop_primitives(prims, hit_t, init):
-    """Running minimum of ``hit_t(one primitive) -> f32[...]`` over the masked-in primitives,
-    one at a time (the per-pixel working set stays in cache), stopping after the last one."""
-    prims, count = _valid_first(prims)
-
-    def body(state):
-        k, tmin = state
-        one = {name: v[k] for name, v in prims.items()}
-        return k + 1, jnp.minimum(tmin, hit_t(one))
-
-    return jax.lax.while_loop(lambda st: st[0] < count, body, (jnp.int32(0), init))[1]
+    """``_loop_by_kind`` with the one ``hit_t`` for every kind."""
+    return _loop_by_kind({**prims, "kind": jnp.zeros_like(prims["kind"])}, [hit_t], init)
 
 
 def _intersect(prims, origin, dirs, mode: str | None = None):
