@@ -309,9 +309,11 @@ def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None
 
     def nearest(d2_of, occ_mask):  # d2_of(n) -> [..., n] for the first n samples
         # Two sums, not one shared [A, Z, n] array: each reduction then fuses with its sum.
-        d_first = jnp.where(occ_mask, d2_of(1)[..., 0], jnp.inf)
+        v_first = _first_argmin(jnp.where(occ_mask, d2_of(1)[..., 0], jnp.inf))
+        if q.shape[0] == 1:
+            return v_first, v_first
         d_any = jnp.where(occ_mask, jnp.min(d2_of(q.shape[0]), axis=-1), jnp.inf)
-        return _first_argmin(d_first), _first_argmin(d_any)
+        return v_first, _first_argmin(d_any)
 
     def whole(_):
         def d2_of(n):

@@ -357,8 +357,8 @@ def _intersect_level(prims, origin, cos_yaw, sin_yaw, camera: Camera):
         return _first_hit(*_quadric_interval(o, d, w))
 
     init = jnp.full((camera.height, camera.width), jnp.inf, jnp.float32)
-    kernels = {KIND_BOX: generic, KIND_CYLINDER: cylinder, KIND_QUADRIC: quadric}
-    return _loop_by_kind(prims, [kernels[k] for k in range(len(kernels))], init)
+    # Indexed by kind: KIND_BOX = 0, KIND_CYLINDER = 1, KIND_QUADRIC = 2.
+    return _loop_by_kind(prims, [generic, cylinder, quadric], init)
 
 
 def _intersect_block(prims, origin, dirs):
