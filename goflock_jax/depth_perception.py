@@ -77,10 +77,13 @@ noise" below). Per drone, one update does:
    range the drone follows w1, which in open space lies on the straight line to the goal at the
    window's edge, so nothing is lost. Everything returned is ``stop_gradient``-ed.
 
-Loops over the drones: steps 1 and 3-5 are ``vmap``-ed (straight-line array work that
-vectorises), the window shift (2) and steps 6-7 run one drone after another (``lax.map``), so
+Loops over the drones: steps 1, 3 and 4 are ``vmap``-ed (straight-line array work that
+vectorises), the window shift (2) and steps 5-7 run one drone after another (``lax.map``), so
 each drone's ``lax.cond``s and sweep rounds cost only what that drone needs (under ``vmap``
-every drone would pay for the slowest). Either way gives the same numbers.
+every drone would pay for the slowest), and the inflation reads the fused map as stored
+instead of XLA fusing (recomputing) the fusion into each of the dilation's reads. Either way
+gives the same numbers. On the CPU the wavefront sweeps, the path descent and the 3 x 3 x 3
+dilation run as compiled C++ kernels (``goflock_jax.native``; the same numbers bit for bit).
 
 Pose noise (``Config.pos_noise_std``) is applied by ``sim`` before the backend sees ``pos``: the
 image is rendered from and fused at the same believed pose, so the map stays registered to the
@@ -101,7 +104,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import grid_astar
+from goflock_jax import grid_astar, native
 from goflock_jax import occupancy as occ_lib
 from goflock_jax import raycast_depth as rd
 from goflock_jax.params import Config
@@ -233,6 +236,12 @@ def integrate_projective(log_odds, origin, cell: float, depth, camera: rd.Camera
 
 def _dilate_cube3(a):
     """Dilation of bool[X,Y,Z] by the 3x3x3 cube (separable; outside = False)."""
+    if native.available():  # the same ORs in C++ (XLA's byte-wise bool loops are slow)
+        return native.dilate_cube3(a)
+    return _dilate_cube3_xla(a)
+
+
+def _dilate_cube3_xla(a):
     for ax in range(3):
         n = a.shape[ax]
         pad = [(0, 0)] * 3
@@ -311,13 +320,11 @@ def move_window(cfg: Config, log_odds, origin, p):
     return log_odds, origin, move
 
 
-def _sense(params, cfg: Config, world: World, state_i, moved, i, p, v, others, key, body_rot=None):
-    """Steps 1-5 and the planner's inputs for drone i, whose window ``move_window`` has already
-    placed (``moved``: it moved now): returns (log_odds, yaw, occupied, free, seed, init, warm).
-    With ``body_rot`` f32[3,3] (a rigid-body drone's body → world rotation) the camera is fixed
-    to the body, tilt included, instead of following the heading rule."""
-    cell = cfg.grid_cell
-    log_odds, origin, yaw, w1_prev, dist_prev, free_prev, planned, _ = state_i
+def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_rot=None):
+    """Steps 1, 3 and 4 for drone i, whose window ``move_window`` has already placed: returns
+    (log_odds, yaw). With ``body_rot`` f32[3,3] (a rigid-body drone's body → world rotation)
+    the camera is fixed to the body, tilt included, instead of following the heading rule."""
+    log_odds, origin, yaw, w1_prev = state_i
     goal = world.goal.astype(jnp.float32)
     # 1. heading
     if body_rot is None:
@@ -330,25 +337,30 @@ def _sense(params, cfg: Config, world: World, state_i, moved, i, p, v, others, k
     # 3. image, 4. map
     others_mask = jnp.arange(others.shape[0]) != i
     depth = render(cfg, world, p, rotation, others, others_mask, key, level=body_rot is None)
-    log_odds = integrate_projective(log_odds, origin, cell, depth, cfg.camera, p, rotation)
+    log_odds = integrate_projective(log_odds, origin, cfg.grid_cell, depth, cfg.camera, p, rotation)
+    return log_odds, yaw
+
+
+def _plan(params, cfg: Config, world: World, origin, p, log_odds, free_prev, dist_prev, planned,
+          moved):  # fmt: skip
+    """Steps 5-7 for one drone (``moved``: its window moved in this update): returns
+    (free, dist, rounds, converged, Percept)."""
+    cell = cfg.grid_cell
     occupied = log_odds > 0.0
     # 5. inflation
     delta = jax.lax.stop_gradient(params.delta)
     free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells)
-    # planner inputs (6.)
-    seed = grid_astar.goal_seed(cfg.map_shape, grid_astar.world_to_cell(goal, origin, cell), free)
+    # 6. plan
+    goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cell)
+    seed = grid_astar.goal_seed(cfg.map_shape, goal_cell, free)
     if cfg.warm_start:
-        warm = planned & ~moved & ~jnp.any(free_prev & ~free)
+        warm = planned & ~moved & ~occ_lib.any_true(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
         warm, init_d = jnp.bool_(False), jnp.full(cfg.map_shape, jnp.inf, jnp.float32)
-    return log_odds, yaw, occupied, free, seed, init_d, warm
-
-
-def _plan(cfg: Config, world: World, origin, p, occupied, free, seed, init_d, warm):
-    """Steps 6-7 for one drone: returns (dist, rounds, converged, Percept)."""
     dist, converged, rounds = plan_distance(free, seed, init_d, cfg.wavefront_rounds, warm)
-    return dist, rounds, converged, _percept(cfg, world, origin, p, occupied, free, dist)
+    percept = _percept(cfg, world, origin, p, occupied, free, dist)
+    return free, dist, rounds, converged, percept
 
 
 def _percept(cfg, world, origin, p, occupied, free, dist):
@@ -381,22 +393,21 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     log_odds, origin, moved = jax.lax.map(
         lambda x: move_window(cfg, *x), (state.log_odds, state.origin, pos)
     )
-    rows = (
-        log_odds, origin, state.yaw, state.w1, state.dist, state.free, state.planned, state.rounds,
-    )  # fmt: skip
-    # Sensing (steps 1-5) vmapped over the drones: rendering, fusion and inflation are
-    # straight-line array work that vectorises well. Planning and the percept one drone after
+    rows = (log_odds, origin, state.yaw, state.w1)
+    # Sensing (steps 1, 3, 4) vmapped over the drones: rendering and fusion are straight-line
+    # array work that vectorises well. Inflation, planning and the percept one drone after
     # another (lax.map): each drone's sweep rounds (while_loop) and lax.conds then cost only what
     # that drone needs, where vmap would run every drone for as many rounds as the slowest.
-    xs = (rows, moved, jnp.arange(m), pos, vel, keys)
+    xs = (rows, jnp.arange(m), pos, vel, keys)
     if rot is None:
-        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:5], pos, x[5]))(*xs)
+        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4]))(*xs)
     else:
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
-        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:5], pos, x[5], x[6]))(*xs, rot)
-    log_odds, yaw, occupied, free, seed, init_d, warm = sensed
-    dist, rounds, converged, percepts = jax.lax.map(
-        lambda x: _plan(cfg, world, *x), (origin, pos, occupied, free, seed, init_d, warm)
+        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4], x[5]))(*xs, rot)
+    log_odds, yaw = sensed
+    free, dist, rounds, converged, percepts = jax.lax.map(
+        lambda x: _plan(params, cfg, world, *x),
+        (origin, pos, log_odds, state.free, state.dist, state.planned, moved),
     )
     planned = jnp.ones((m,), bool)
     new_state = DepthMaps(log_odds, origin, yaw, percepts.w1, dist, free, planned, rounds)

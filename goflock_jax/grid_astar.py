@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from goflock_jax import native
 from goflock_jax.types import pytree_dataclass
 
 SQRT2 = math.sqrt(2.0)
@@ -208,6 +209,16 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True):
     saves nothing: both branches run). Returns (dist, converged bool[], rounds int32[]: sweep
     rounds run, 0 when ``init`` already was the solution).
     """
+    if native.available():
+        # Same algorithm, same floats, compiled C++ (goflock_jax.native): bit-equal, faster.
+        # The outputs are piecewise constant in the inputs: no gradient flows through them.
+        free, seed, init = (lax.stop_gradient(x) for x in (free, seed, init))
+        return native.sweep_to_fixed_point(free, seed, init, max_rounds, check_init)
+    return _sweep_to_fixed_point_xla(free, seed, init, max_rounds, check_init)
+
+
+def _sweep_to_fixed_point_xla(free, seed, init, max_rounds: int, check_init=True):
+    """Pure-JAX :func:`sweep_to_fixed_point` (the reference of the native kernel)."""
     d0 = jnp.where(free, jnp.minimum(seed, init), INF)
     free_t = (jnp.transpose(free, (1, 0, 2)), jnp.transpose(free, (2, 0, 1)))
 
@@ -394,6 +405,13 @@ def descend_path(dist, start, n_steps: int):
     """
     if n_steps < 1:
         raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
+    if native.available():  # the same steps in C++ (goflock_jax.native), stopping when stopped
+        return native.descend_path(lax.stop_gradient(dist), start, n_steps)
+    return _descend_path_xla(dist, start, n_steps)
+
+
+def _descend_path_xla(dist, start, n_steps: int):
+    """Pure-JAX :func:`descend_path` (the reference of the native kernel)."""
     dist = jnp.asarray(dist, jnp.float32)
     start = jnp.clip(jnp.asarray(start, jnp.int32), 0, jnp.asarray(dist.shape) - 1)
     dpad = jnp.pad(dist, 2, constant_values=INF)

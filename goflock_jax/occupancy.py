@@ -273,6 +273,12 @@ def inflate(occ, radius, cell: float | None = None, *, max_radius_cells: int | N
 # Nearest-obstacle queries
 
 
+def any_true(x) -> jax.Array:
+    """``jnp.any(x)`` of a large bool array, as an int8 maximum: XLA's CPU code splits a bool
+    reduction over more than 32 elements into slow windowed reductions (~3x the time)."""
+    return jnp.max(jnp.asarray(x, bool).reshape(-1).astype(jnp.int8)) > 0
+
+
 def _axis_terms(q, origin, cell, shape, surface: bool):
     """Squared per-axis distances [s_a, n] from query points q [n,3] to each voxel slab (cube
     extent or centre) along axis a; the distance to a voxel is separable over the axes."""
@@ -348,7 +354,7 @@ def _voxel_lo(v, shape, origin, cell):
 def _nearest_point(occ, origin, cell, p, v, surface: bool) -> Nearest:
     lo = _voxel_lo(v, occ.shape, origin, cell)
     pt = jnp.clip(p, lo, lo + cell) if surface else lo + 0.5 * cell
-    any_occ = jnp.any(occ)
+    any_occ = any_true(occ)
     far_pt = p + jnp.array([FAR, 0.0, 0.0], jnp.float32)
     return Nearest(
         jnp.where(any_occ, pt, far_pt), jnp.where(any_occ, jnp.sqrt(jnp.sum((p - pt) ** 2)), FAR)
@@ -408,7 +414,7 @@ def nearest_and_segment(
     s = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32) if n_samples > 1 else jnp.zeros(1)
     q = a + s[:, None] * (b - a)  # [n,3]
     v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns)
-    any_occ = jnp.any(occ)
+    any_occ = any_true(occ)
     lo_v = _voxel_lo(v, occ.shape, origin, cell)
     hi_v = lo_v + cell
     near_v = jnp.clip(q, lo_v, hi_v) if surface else jnp.broadcast_to(lo_v + 0.5 * cell, q.shape)

@@ -1,0 +1,184 @@
+"""Native CPU kernel of the wavefront planner (an XLA FFI custom call compiled on first use).
+
+XLA's CPU code for the slab sweeps of :func:`goflock_jax.grid_astar.sweep_to_fixed_point` is
+not vectorised (~2.3 ns per cell and step, whatever the slab size), and in the depth pipeline
+the planner was over a third of the time. ``wavefront.cc`` (beside this file) runs the same
+algorithm, the same float32 operations on the same operands, as one C++ custom call: the
+results are bit for bit those of the pure-JAX path (tested), ~10x faster.
+
+The library is compiled with the system's C++ compiler the first time it is needed (a few
+seconds), into ``$GOFLOCK_NATIVE_CACHE`` (default ``~/.cache/goflock_jax``) under a name that
+hashes the source, the flags and the jaxlib version, and loaded from there afterwards. It is
+compiled for several instruction sets (GCC ``target_clones``: AVX-512, AVX2, baseline), so a
+cache shared by different machines stays valid. It is used only on the CPU backend;
+``GOFLOCK_NATIVE=0`` turns it off. Without a compiler, or if the build fails, a warning says
+why once and the pure-JAX path runs (same numbers, slower).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+import tempfile
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SOURCE = pathlib.Path(__file__).with_name("wavefront.cc")
+# FFI target name -> symbol of its handler in the library
+TARGETS = {
+    "goflock_sweep_to_fixed_point": "GoflockSweepToFixedPoint",
+    "goflock_descend_path": "GoflockDescendPath",
+    "goflock_dilate_cube3": "GoflockDilateCube3",
+}
+FLAGS = ("-O3", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
+
+
+def _cache_dir() -> pathlib.Path:
+    root = os.environ.get("GOFLOCK_NATIVE_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "goflock_jax"
+    )
+    return pathlib.Path(root)
+
+
+def _build(compiler: str) -> pathlib.Path:
+    """Compile (or find) the shared library; returns its path. Raises on a failed build."""
+    import jaxlib
+
+    include = jax.ffi.include_dir()
+    key = hashlib.sha256(
+        SOURCE.read_bytes() + " ".join(FLAGS).encode() + jaxlib.__version__.encode()
+    ).hexdigest()[:16]
+    lib = _cache_dir() / f"libgoflock_wavefront_{key}.so"
+    if lib.exists():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build into a temporary file and rename: concurrent first uses never see half a library.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    try:
+        cmd = [compiler, *FLAGS, "-isystem", include, str(SOURCE), "-o", tmp]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return lib
+
+
+@functools.cache
+def _load() -> bool:
+    """Build, load and register the kernel once per process; False (with a warning) if not."""
+    if os.environ.get("GOFLOCK_NATIVE", "1") == "0":
+        return False
+    compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if compiler is None:
+        warnings.warn(
+            "goflock_jax.native: no C++ compiler found (set CXX); the planner runs in pure JAX "
+            "(same results, slower)",
+            stacklevel=3,
+        )
+        return False
+    try:
+        handle = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+        for target, symbol in TARGETS.items():
+            capsule = jax.ffi.pycapsule(getattr(handle, symbol))
+            jax.ffi.register_ffi_target(target, capsule, platform="cpu")
+    except Exception as err:  # any build or load failure: fall back, say why
+        warnings.warn(
+            f"goflock_jax.native: kernel unavailable ({err}); the planner runs in pure JAX "
+            "(same results, slower)",
+            stacklevel=3,
+        )
+        return False
+    return True
+
+
+def available() -> bool:
+    """The native planner kernel is usable for computations on the default (CPU) backend."""
+    return jax.default_backend() == "cpu" and _load()
+
+
+def _require():
+    if not _load():
+        raise RuntimeError("goflock_jax.native: the kernels are unavailable (see the warning)")
+
+
+def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init):
+    """Native twin of ``grid_astar.sweep_to_fixed_point`` (same contract and results).
+
+    free bool[...,X,Y,Z], seed/init f32[...,X,Y,Z], check_init bool or bool[...]; leading
+    dims are a batch. Returns (dist f32[...,X,Y,Z], converged bool[...], rounds int32[...]).
+    """
+    free = jnp.asarray(free, bool)
+    seed = jnp.asarray(seed, jnp.float32)
+    init = jnp.asarray(init, jnp.float32)
+    if free.ndim < 3:
+        raise ValueError(f"sweep_to_fixed_point: free must be [..., X, Y, Z], got {free.shape}")
+    if seed.shape != free.shape or init.shape != free.shape:
+        raise ValueError(
+            f"sweep_to_fixed_point: seed {seed.shape} and init {init.shape} must have free's "
+            f"shape {free.shape}"
+        )
+    _require()
+    batch = free.shape[:-3]
+    call = jax.ffi.ffi_call(
+        "goflock_sweep_to_fixed_point",
+        (
+            jax.ShapeDtypeStruct(free.shape, jnp.float32),
+            jax.ShapeDtypeStruct(batch, jnp.bool_),
+            jax.ShapeDtypeStruct(batch, jnp.int32),
+        ),
+        vmap_method="broadcast_all",
+    )
+    return call(
+        free,
+        seed,
+        init,
+        jnp.broadcast_to(jnp.asarray(check_init, bool), batch),
+        max_rounds=np.int32(max_rounds),
+    )
+
+
+def descend_path(dist, start, n_steps: int):
+    """Native twin of ``grid_astar.descend_path`` (same contract and results): dist
+    f32[...,X,Y,Z], start int32[...,3] -> path int32[...,n_steps+1,3]."""
+    dist = jnp.asarray(dist, jnp.float32)
+    start = jnp.asarray(start, jnp.int32)
+    if dist.ndim < 3 or start.shape != (*dist.shape[:-3], 3):
+        raise ValueError(
+            f"descend_path: dist must be [..., X, Y, Z] and start [..., 3] with the same leading "
+            f"dims, got {dist.shape} and {start.shape}"
+        )
+    if n_steps < 1:
+        raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
+    _require()
+    call = jax.ffi.ffi_call(
+        "goflock_descend_path",
+        jax.ShapeDtypeStruct((*dist.shape[:-3], n_steps + 1, 3), jnp.int32),
+        vmap_method="broadcast_all",
+    )
+    return call(dist, start)
+
+
+def dilate_cube3(occ):
+    """Native twin of ``depth_perception._dilate_cube3``: bool[...,X,Y,Z] dilated by the
+    3 x 3 x 3 cube (outside the grid False)."""
+    occ = jnp.asarray(occ, bool)
+    if occ.ndim < 3:
+        raise ValueError(f"dilate_cube3: occ must be [..., X, Y, Z], got {occ.shape}")
+    _require()
+    call = jax.ffi.ffi_call(
+        "goflock_dilate_cube3", jax.ShapeDtypeStruct(occ.shape, jnp.bool_),
+        vmap_method="broadcast_all",
+    )  # fmt: skip
+    return call(occ)

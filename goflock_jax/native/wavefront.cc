@@ -1,0 +1,416 @@
+// Native CPU kernel of grid_astar.sweep_to_fixed_point (XLA FFI custom call).
+//
+// The same algorithm as the JAX code, step for step: start from where(free, min(seed, init), inf),
+// optionally test it with one 26-neighbour Jacobi relaxation, then repeat {slab-sweep round,
+// Jacobi test} until the test changes nothing or max_rounds rounds have run. Every cell value is
+// computed from the same operands with the same float32 additions (1, sqrt 2, sqrt 3) and minima
+// as the JAX code (min(a, b) + c == min(a + c, b + c) exactly: rounding is monotone), so the
+// results are bit for bit those of the pure-JAX path; only the loops are compiled ahead (XLA's CPU
+// loops over a slab are not vectorised: ~2.3 ns per cell and step there).
+//
+// Inputs  free  bool[..., X, Y, Z]   seed, init  f32[..., X, Y, Z]   check_init  bool[...]
+// Attr    max_rounds  int32
+// Outputs dist  f32[..., X, Y, Z]    converged  bool[...]            rounds  int32[...]
+// Leading dims are a batch (vmap), each element solved on its own.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr float kInf = std::numeric_limits<float>::infinity();
+constexpr float kSqrt2 = static_cast<float>(1.4142135623730951);  // == jnp.float32(math.sqrt(2))
+constexpr float kSqrt3 = static_cast<float>(1.7320508075688772);
+
+struct Grid {
+  int64_t nx, ny, nz;
+};
+
+#define GF_INLINE inline __attribute__((always_inline))
+
+// Minimum and maximum by value (std::min's references kept GCC from vectorising the loops);
+// the same result as jnp.minimum / jnp.maximum for the non-NaN values that occur.
+GF_INLINE float vmin(float a, float b) { return b < a ? b : a; }
+GF_INLINE float vmax(float a, float b) { return a < b ? b : a; }
+
+// Scratch buffers, one set per thread (two host devices run their programs on two threads).
+// Blocked cells are carried as a float "wall" (0 free, +inf blocked): where(free, v, inf) is
+// max(v, wall) exactly for the v >= 0 that occur, and a float max vectorises where a bool
+// select did not.
+struct Scratch {
+  std::vector<float> wall, wall_t;  // [X, Y, Z] and its [Z, X*Y] transpose
+  std::vector<float> slab;          // (A + 2) x (B + 2) padded copy of the previous slab
+  std::vector<float> pad;           // (X + 2) x (Y + 2) x (Z + 2) padded copy of the field
+  std::vector<float> z1, y1, yz, col;
+};
+
+// Relax slab `cur` (A rows of B cells, row stride `stride_a`) from the padded previous slab P
+// through its 9 offset neighbours (JAX: grid_astar._relax_from_slab).
+GF_INLINE void relax_slab(const float* __restrict P, float* __restrict cur,
+                          const float* __restrict wall, int64_t A, int64_t B, int64_t stride_a) {
+  const int64_t w = B + 2;
+  for (int64_t a = 0; a < A; ++a) {
+    const float* pm = P + a * w;
+    const float* p0 = pm + w;
+    const float* pp = p0 + w;
+    float* __restrict row = cur + a * stride_a;
+    const float* __restrict wrow = wall + a * stride_a;
+    for (int64_t b = 0; b < B; ++b) {
+      const float q0 = p0[b + 1];
+      const float q1 = vmin(p0[b], p0[b + 2]);
+      const float q0a = vmin(pm[b + 1], pp[b + 1]);
+      const float q1a = vmin(vmin(pm[b], pm[b + 2]), vmin(pp[b], pp[b + 2]));
+      const float cand =
+          vmin(vmin(q0 + 1.0f, q1 + kSqrt2), vmin(q0a + kSqrt2, q1a + kSqrt3));
+      row[b] = vmax(vmin(row[b], cand), wrow[b]);
+    }
+  }
+}
+
+GF_INLINE void load_slab(float* __restrict P, const float* __restrict cur, int64_t A, int64_t B,
+                         int64_t stride_a) {
+  const int64_t w = B + 2;
+  for (int64_t a = 0; a < A; ++a)
+    for (int64_t b = 0; b < B; ++b) P[(a + 1) * w + 1 + b] = cur[a * stride_a + b];
+}
+
+// Gauss-Seidel sweep over `n` slabs `slab_stride` apart, forward then backward.
+GF_INLINE void sweep9(float* d, const float* wall, int64_t n, int64_t slab_stride, int64_t A,
+                      int64_t B, int64_t stride_a, Scratch& s) {
+  s.slab.assign((A + 2) * (B + 2), kInf);
+  for (int64_t i = 0; i < n; ++i) {
+    relax_slab(s.slab.data(), d + i * slab_stride, wall + i * slab_stride, A, B, stride_a);
+    load_slab(s.slab.data(), d + i * slab_stride, A, B, stride_a);
+  }
+  std::fill(s.slab.begin(), s.slab.end(), kInf);
+  for (int64_t i = n - 1; i >= 0; --i) {
+    relax_slab(s.slab.data(), d + i * slab_stride, wall + i * slab_stride, A, B, stride_a);
+    load_slab(s.slab.data(), d + i * slab_stride, A, B, stride_a);
+  }
+}
+
+// out[c][r] = in[r][c] for in [rows, cols], in 16 x 16 blocks (each block's lines stay in L1).
+GF_INLINE void transpose(const float* __restrict in, float* __restrict out, int64_t rows,
+                         int64_t cols) {
+  constexpr int64_t kB = 16;
+  for (int64_t r0 = 0; r0 < rows; r0 += kB)
+    for (int64_t c0 = 0; c0 < cols; c0 += kB) {
+      const int64_t r1 = r0 + kB < rows ? r0 + kB : rows, c1 = c0 + kB < cols ? c0 + kB : cols;
+      for (int64_t c = c0; c < c1; ++c)
+        for (int64_t r = r0; r < r1; ++r) out[c * rows + r] = in[r * cols + c];
+    }
+}
+
+// Z sweeps through the straight neighbour only (JAX: grid_astar._relax_straight), on the field
+// transposed to [Z, X*Y] so that each step is one contiguous, vectorised slab.
+GF_INLINE void sweep_z(float* __restrict d, const Grid& g, Scratch& s) {
+  const int64_t cols = g.nx * g.ny, nz = g.nz;
+  s.col.resize(cols * nz);
+  float* __restrict t = s.col.data();
+  const float* __restrict wt = s.wall_t.data();
+  transpose(d, t, cols, nz);
+  for (int64_t c = 0; c < cols; ++c) t[c] = vmax(t[c], wt[c]);
+  for (int64_t k = 1; k < nz; ++k) {
+    float* __restrict cur = t + k * cols;
+    const float* __restrict prev = cur - cols;
+    const float* __restrict w = wt + k * cols;
+    for (int64_t c = 0; c < cols; ++c) cur[c] = vmax(vmin(cur[c], prev[c] + 1.0f), w[c]);
+  }
+  for (int64_t k = nz - 2; k >= 0; --k) {
+    float* __restrict cur = t + k * cols;
+    const float* __restrict next = cur + cols;
+    const float* __restrict w = wt + k * cols;
+    for (int64_t c = 0; c < cols; ++c) cur[c] = vmax(vmin(cur[c], next[c] + 1.0f), w[c]);
+  }
+  transpose(t, d, nz, cols);
+}
+
+// One round (JAX: grid_astar._sweep_round): X and Y sweeps through 9 neighbours, Z straight.
+// (The backward Z sweep's first slab, k = nz - 1, relaxes from +inf: only the wall applies,
+// which the forward sweep already did.)
+GF_INLINE void sweep_round(float* d, const Grid& g, Scratch& s) {
+  const float* wall = s.wall.data();
+  sweep9(d, wall, g.nx, g.ny * g.nz, g.ny, g.nz, g.nz, s);  // slabs i: rows j, cells k
+  sweep9(d, wall, g.ny, g.nz, g.nx, g.nz, g.ny * g.nz, s);  // slabs j: rows i, cells k
+  sweep_z(d, g, s);
+}
+
+// One row of the Jacobi relaxation: d[k] <- max(min(d[k], seed[k], cand[k]), wall[k]) from the
+// separable minima around it; returns how many cells changed.
+GF_INLINE int32_t bellman_row(
+    const float* __restrict pxm, const float* __restrict pxp, const float* __restrict y1m,
+    const float* __restrict y1c, const float* __restrict y1p, const float* __restrict z1m,
+    const float* __restrict z1c, const float* __restrict z1p, const float* __restrict yzm,
+    const float* __restrict yzc, const float* __restrict yzp, const float* __restrict seed,
+    const float* __restrict wall, float* __restrict d, int64_t Z) {
+  int32_t changed = 0;
+  for (int64_t k = 0; k < Z; ++k) {
+    const float one = vmin(vmin(pxm[k], pxp[k]), vmin(y1c[k], z1c[k]));
+    const float two =
+        vmin(vmin(vmin(y1m[k], y1p[k]), vmin(z1m[k], z1p[k])), yzc[k]);
+    const float three = vmin(yzm[k], yzp[k]);
+    const float cand = vmin(vmin(one + 1.0f, two + kSqrt2), three + kSqrt3);
+    const float old = d[k];
+    const float v = vmax(vmin(vmin(old, seed[k]), cand), wall[k]);
+    changed += v != old;
+    d[k] = v;
+  }
+  return changed;
+}
+
+// One Jacobi relaxation over all 26 neighbours in place (JAX: grid_astar.bellman_relax, the same
+// separable minima); returns whether it changed nothing.
+GF_INLINE bool bellman(float* __restrict d, const float* __restrict seed, const Grid& g,
+                       Scratch& s) {
+  const int64_t X = g.nx, Y = g.ny, Z = g.nz, PY = Y + 2, PZ = Z + 2;
+  s.pad.assign((X + 2) * PY * PZ, kInf);
+  float* __restrict p = s.pad.data();
+  const float* __restrict wall = s.wall.data();
+  for (int64_t i = 0; i < X; ++i)
+    for (int64_t j = 0; j < Y; ++j)
+      for (int64_t k = 0; k < Z; ++k)
+        p[((i + 1) * PY + j + 1) * PZ + 1 + k] = d[(i * Y + j) * Z + k];
+  // z1[i', j', k] = min over k +- 1 (i', j' padded), y1[i', j, k] and yz[i', j, k] over j +- 1.
+  s.z1.resize((X + 2) * PY * Z);
+  s.y1.resize((X + 2) * Y * Z);
+  s.yz.resize((X + 2) * Y * Z);
+  float* __restrict z1 = s.z1.data();
+  float* __restrict y1 = s.y1.data();
+  float* __restrict yz = s.yz.data();
+  for (int64_t r = 0; r < (X + 2) * PY; ++r)
+    for (int64_t k = 0; k < Z; ++k) z1[r * Z + k] = vmin(p[r * PZ + k], p[r * PZ + k + 2]);
+  for (int64_t i = 0; i < X + 2; ++i)
+    for (int64_t j = 0; j < Y; ++j)
+      for (int64_t k = 0; k < Z; ++k) {
+        y1[(i * Y + j) * Z + k] = vmin(p[(i * PY + j) * PZ + 1 + k], p[(i * PY + j + 2) * PZ + 1 + k]);
+        yz[(i * Y + j) * Z + k] = vmin(z1[(i * PY + j) * Z + k], z1[(i * PY + j + 2) * Z + k]);
+      }
+  int32_t changed = 0;  // cells changed (an integer sum: it vectorises, a bool "and" did not)
+  for (int64_t i = 0; i < X; ++i)
+    for (int64_t j = 0; j < Y; ++j) {
+      const int64_t I = i + 1;  // padded index along X
+      const int64_t base = (i * Y + j) * Z;
+      changed += bellman_row(
+          p + ((I - 1) * PY + j + 1) * PZ + 1, p + ((I + 1) * PY + j + 1) * PZ + 1,
+          y1 + ((I - 1) * Y + j) * Z, y1 + (I * Y + j) * Z, y1 + ((I + 1) * Y + j) * Z,
+          z1 + ((I - 1) * PY + j + 1) * Z, z1 + (I * PY + j + 1) * Z, z1 + ((I + 1) * PY + j + 1) * Z,
+          yz + ((I - 1) * Y + j) * Z, yz + (I * Y + j) * Z, yz + ((I + 1) * Y + j) * Z,
+          seed + base, wall + base, d + base, Z);
+    }
+  return changed == 0;
+}
+
+// One batch element. Compiled for several instruction sets; the loader picks the best one.
+__attribute__((target_clones("avx512f", "avx2", "default"))) void solve(
+    const bool* fr, const float* seed, const float* init, bool check_init, int32_t max_rounds,
+    const Grid& g, float* d, bool* converged, int32_t* rounds) {
+  thread_local Scratch s;
+  const int64_t n = g.nx * g.ny * g.nz, cols = g.nx * g.ny;
+  s.wall.resize(n);
+  s.wall_t.resize(n);
+  // 0x7f800000 is +inf: the bit pattern, so the loop has no branch (fr is random).
+  auto* wall_bits = reinterpret_cast<uint32_t*>(s.wall.data());
+  const auto* fr_bytes = reinterpret_cast<const uint8_t*>(fr);
+  for (int64_t c = 0; c < n; ++c) wall_bits[c] = (1u - fr_bytes[c]) * 0x7f800000u;
+  transpose(s.wall.data(), s.wall_t.data(), cols, g.nz);
+  for (int64_t c = 0; c < n; ++c) d[c] = vmax(vmin(seed[c], init[c]), s.wall[c]);
+  bool conv = check_init ? bellman(d, seed, g, s) : false;
+  int32_t r = 0;
+  while (!conv && r < max_rounds) {
+    sweep_round(d, g, s);
+    conv = bellman(d, seed, g, s);
+    ++r;
+  }
+  *converged = conv;
+  *rounds = r;
+}
+
+ffi::Error SweepToFixedPoint(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> seed,
+                             ffi::Buffer<ffi::F32> init, ffi::Buffer<ffi::PRED> check_init,
+                             int32_t max_rounds, ffi::ResultBuffer<ffi::F32> dist,
+                             ffi::ResultBuffer<ffi::PRED> converged,
+                             ffi::ResultBuffer<ffi::S32> rounds) {
+  const auto dims = free.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
+  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  const int64_t n = g.nx * g.ny * g.nz;
+  if (seed.element_count() != free.element_count() || init.element_count() != free.element_count())
+    return ffi::Error::InvalidArgument("free, seed and init must have the same shape");
+  const int64_t batch = n > 0 ? static_cast<int64_t>(free.element_count()) / n : 0;
+  if (static_cast<int64_t>(check_init.element_count()) != batch)
+    return ffi::Error::InvalidArgument("check_init must have the batch shape");
+  for (int64_t b = 0; b < batch; ++b)
+    solve(free.typed_data() + b * n, seed.typed_data() + b * n, init.typed_data() + b * n,
+          check_init.typed_data()[b], max_rounds, g, dist->typed_data() + b * n,
+          converged->typed_data() + b, rounds->typed_data() + b);
+  return ffi::Error::Success();
+}
+
+
+// ---------------------------------------------------------------------------------------------
+// Path descent (JAX: grid_astar.descend_path): the same 26 and 125 offsets in the same order,
+// the same float32 sums d + cost and first-index argmin, out-of-grid cells +inf.
+
+struct Offsets {
+  int32_t o[125][3];
+  float cost[125];
+  int n;
+};
+
+// itertools.product over `lo..hi` per axis, (0, 0, 0) skipped when `skip_zero`.
+Offsets make_offsets(int lo, int hi, bool skip_zero) {
+  Offsets t{};
+  for (int a = lo; a <= hi; ++a)
+    for (int b = lo; b <= hi; ++b)
+      for (int c = lo; c <= hi; ++c) {
+        if (skip_zero && a == 0 && b == 0 && c == 0) continue;
+        t.o[t.n][0] = a, t.o[t.n][1] = b, t.o[t.n][2] = c;
+        t.cost[t.n] = static_cast<float>(std::sqrt(static_cast<double>(a * a + b * b + c * c)));
+        ++t.n;
+      }
+  return t;
+}
+
+inline float at(const float* d, const Grid& g, int64_t i, int64_t j, int64_t k) {
+  if (i < 0 || j < 0 || k < 0 || i >= g.nx || j >= g.ny || k >= g.nz) return kInf;
+  return d[(i * g.ny + j) * g.nz + k];
+}
+
+// Index of the neighbour minimising d + cost (first on ties, 0 if all are +inf) and its d.
+inline int best_neighbour(const float* d, const Grid& g, const int32_t* c, const Offsets& t,
+                          float* d_best) {
+  int best = 0;
+  float best_score = kInf, best_d = kInf;
+  for (int n = 0; n < t.n; ++n) {
+    const float dn = at(d, g, c[0] + t.o[n][0], c[1] + t.o[n][1], c[2] + t.o[n][2]);
+    const float score = dn + t.cost[n];
+    if (score < best_score || n == 0) best = n, best_score = score, best_d = dn;
+  }
+  *d_best = best_d;
+  return best;
+}
+
+void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_steps, int32_t* path) {
+  static const Offsets k26 = make_offsets(-1, 1, true);
+  static const Offsets k125 = make_offsets(-2, 2, false);
+  int32_t c[3];
+  const int64_t dims[3] = {g.nx, g.ny, g.nz};
+  for (int a = 0; a < 3; ++a)
+    c[a] = static_cast<int32_t>(std::clamp<int64_t>(start[a], 0, dims[a] - 1));
+  std::copy(c, c + 3, path);
+  for (int64_t s = 1; s <= n_steps; ++s) {
+    const float here = at(d, g, c[0], c[1], c[2]);
+    float d_best;
+    if (s == 1 && !(here < kInf)) {  // escape from an inf cell: best finite cell of the 5^3 box
+      const int n = best_neighbour(d, g, c, k125, &d_best);
+      if (d_best + k125.cost[n] < kInf)
+        for (int a = 0; a < 3; ++a) c[a] += k125.o[n][a];
+    } else {
+      const int n = best_neighbour(d, g, c, k26, &d_best);
+      if (d_best < here)
+        for (int a = 0; a < 3; ++a) c[a] += k26.o[n][a];
+      else {  // stopped: it stays put for good (a strict decrease is needed to move)
+        for (int64_t r = s; r <= n_steps; ++r) std::copy(c, c + 3, path + 3 * r);
+        return;
+      }
+    }
+    std::copy(c, c + 3, path + 3 * s);
+  }
+}
+
+ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
+                       ffi::ResultBuffer<ffi::S32> path) {
+  const auto dims = dist.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
+  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  const int64_t n = g.nx * g.ny * g.nz;
+  const int64_t batch = n > 0 ? static_cast<int64_t>(dist.element_count()) / n : 0;
+  const auto pdims = path->dimensions();
+  if (static_cast<int64_t>(start.element_count()) != 3 * batch || pdims.size() < 2)
+    return ffi::Error::InvalidArgument("start must be [..., 3] with dist's batch shape");
+  const int64_t n_steps = pdims[pdims.size() - 2] - 1;
+  for (int64_t b = 0; b < batch; ++b)
+    descend(dist.typed_data() + b * n, g, start.typed_data() + 3 * b, n_steps,
+            path->typed_data() + b * 3 * (n_steps + 1));
+  return ffi::Error::Success();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Dilation by the 3 x 3 x 3 cube (JAX: depth_perception._dilate_cube3): separable ORs along
+// each axis, outside the grid False. Bytes 0/1 (XLA's bool layout), so each pass is a plain
+// vectorised loop of byte ORs.
+
+void dilate3(const uint8_t* in, const Grid& g, uint8_t* out, std::vector<uint8_t>& tmp) {
+  const int64_t X = g.nx, Y = g.ny, Z = g.nz, n = X * Y * Z, SI = Y * Z;
+  tmp.resize(n);
+  uint8_t* t = tmp.data();
+  // along Z (within each row of Z bytes)
+  for (int64_t r = 0; r < X * Y; ++r) {
+    const uint8_t* a = in + r * Z;
+    uint8_t* o = out + r * Z;
+    o[0] = a[0] | (Z > 1 ? a[1] : 0);
+    for (int64_t k = 1; k + 1 < Z; ++k) o[k] = a[k - 1] | a[k] | a[k + 1];
+    if (Z > 1) o[Z - 1] = a[Z - 2] | a[Z - 1];
+  }
+  // along Y (rows j +- 1 of each X slab)
+  for (int64_t i = 0; i < X; ++i)
+    for (int64_t j = 0; j < Y; ++j) {
+      const uint8_t* a = out + i * SI + j * Z;
+      uint8_t* o = t + i * SI + j * Z;
+      const uint8_t* am = j > 0 ? a - Z : a;
+      const uint8_t* ap = j + 1 < Y ? a + Z : a;
+      for (int64_t k = 0; k < Z; ++k) o[k] = am[k] | a[k] | ap[k];
+    }
+  // along X (slabs i +- 1)
+  for (int64_t i = 0; i < X; ++i) {
+    const uint8_t* a = t + i * SI;
+    const uint8_t* am = i > 0 ? a - SI : a;
+    const uint8_t* ap = i + 1 < X ? a + SI : a;
+    uint8_t* o = out + i * SI;
+    for (int64_t e = 0; e < SI; ++e) o[e] = am[e] | a[e] | ap[e];
+  }
+}
+
+ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> out) {
+  const auto dims = occ.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
+  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  const int64_t n = g.nx * g.ny * g.nz;
+  const int64_t batch = n > 0 ? static_cast<int64_t>(occ.element_count()) / n : 0;
+  thread_local std::vector<uint8_t> tmp;
+  const auto* in = reinterpret_cast<const uint8_t*>(occ.typed_data());
+  auto* o = reinterpret_cast<uint8_t*>(out->typed_data());
+  for (int64_t b = 0; b < batch; ++b) dilate3(in + b * n, g, o + b * n, tmp);
+  return ffi::Error::Success();
+}
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockSweepToFixedPoint, SweepToFixedPoint,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Attr<int32_t>("max_rounds")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDescendPath, DescendPath,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDilateCube3, DilateCube3,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::PRED>>());

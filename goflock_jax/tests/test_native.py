@@ -1,0 +1,168 @@
+"""The native (C++, XLA FFI) planner kernels against their pure-JAX references, bit for bit."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from goflock_jax import depth_perception as dp
+from goflock_jax import grid_astar as ga
+from goflock_jax import native
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler: pure-JAX path")
+
+INF = np.float32(np.inf)
+
+
+def _clutter(rng, shape, density):
+    free = rng.uniform(size=shape) > density
+    goal = tuple(int(rng.integers(0, s)) for s in shape)
+    seed = np.full(shape, INF, np.float32)
+    seed[goal] = 0.0
+    return jnp.asarray(free | np.isfinite(seed)), jnp.asarray(seed)
+
+
+def _same(a, b):
+    return all(bool(jnp.array_equal(x, y)) for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("density", [0.0, 0.2, 0.45])
+def test_sweep_cold_and_warm_equal_jax(seed, density):
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(3, 24, 3))
+    free, sd = _clutter(rng, shape, density)
+    cold = jnp.full(shape, INF)
+    ref = ga._sweep_to_fixed_point_xla(free, sd, cold, 64, False)
+    assert _same(native.sweep_to_fixed_point(free, sd, cold, 64, False), ref)
+    assert bool(ref[1])
+    # warm from the solution: 0 rounds; warm from a loose upper bound (solution + 3): rounds
+    for init in (ref[0], ref[0] + 3.0):
+        want = ga._sweep_to_fixed_point_xla(free, sd, init, 64, True)
+        assert _same(native.sweep_to_fixed_point(free, sd, init, 64, True), want)
+
+
+def test_sweep_capped_rounds_equal_jax():
+    """A maze needs many rounds: with a cap of 1 or 2 the unconverged fields agree as well."""
+    free = np.ones((21, 21, 3), bool)
+    free[1:-1:2, :, :] = False
+    for i in range(1, 21, 2):  # gaps alternate ends: a serpentine corridor
+        free[i, 0 if (i // 2) % 2 else -1, :] = True
+    free, sd = jnp.asarray(free), jnp.full(free.shape, INF).at[0, 0, 0].set(0.0)
+    for cap in (1, 2, 40):
+        want = ga._sweep_to_fixed_point_xla(free, sd, jnp.full(free.shape, INF), cap, False)
+        got = native.sweep_to_fixed_point(free, sd, jnp.full(free.shape, INF), cap, False)
+        assert _same(got, want)
+        assert bool(got[1]) == (cap == 40)
+
+
+def test_sweep_vmapped_traced_flag_equal_jax():
+    rng = np.random.default_rng(7)
+    frees, seeds = zip(*(_clutter(rng, (12, 9, 5), 0.3) for _ in range(5)), strict=True)
+    free, sd = jnp.stack(frees), jnp.stack(seeds)
+    cold = ga._sweep_to_fixed_point_xla
+    sol = jax.vmap(lambda f, s: cold(f, s, jnp.full(f.shape, INF), 64, False)[0])(free, sd)
+    flags = jnp.array([True, False, True, False, True])
+    init = jnp.where(flags[:, None, None, None], sol, INF)
+
+    def run(fn):
+        return jax.jit(jax.vmap(lambda f, s, i, c: fn(f, s, i, 64, c)))(free, sd, init, flags)
+
+    assert _same(run(native.sweep_to_fixed_point), run(ga._sweep_to_fixed_point_xla))
+
+
+def test_planner_uses_the_kernel_and_matches_dijkstra():
+    """grid_astar.wavefront goes through the kernel and still equals a Dijkstra reference."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(3)
+    shape = (14, 11, 6)
+    free = rng.uniform(size=shape) > 0.3
+    free[0, 0, 0] = True
+    idx = np.arange(free.size).reshape(shape)
+    rows, cols, w = [], [], []
+    for o, c in zip(ga._OFFS26, ga._COST26, strict=True):
+        src = np.argwhere(free)
+        dst = src + o
+        ok = np.all((dst >= 0) & (dst < shape), 1)
+        src, dst = src[ok], dst[ok]
+        ok = free[tuple(dst.T)]
+        rows += list(idx[tuple(src[ok].T)])
+        cols += list(idx[tuple(dst[ok].T)])
+        w += [float(c)] * int(ok.sum())
+    graph = coo_matrix((w, (rows, cols)), shape=(free.size, free.size)).tocsr()
+    ref = dijkstra(graph, indices=0).reshape(shape)
+    got = np.asarray(ga.wavefront(jnp.asarray(free), jnp.array([0, 0, 0]), max_rounds=64))
+    np.testing.assert_allclose(got[free], ref[free], rtol=1e-5)
+    assert np.all(np.isinf(got[~free]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_descend_equal_jax(seed):
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(4, 20, 3))
+    free, sd = _clutter(rng, shape, 0.35)
+    dist = ga._sweep_to_fixed_point_xla(free, sd, jnp.full(shape, INF), 64, False)[0]
+    blocked = np.argwhere(~np.asarray(free))
+    starts = [rng.integers(-3, np.array(shape) + 3) for _ in range(12)]  # incl. outside
+    starts += list(blocked[:6])  # inside obstacles: the escape step
+    for s in starts:
+        s = jnp.asarray(s, jnp.int32)
+        want = ga._descend_path_xla(dist, s, 30)
+        assert bool(jnp.array_equal(native.descend_path(dist, s, 30), want)), s
+    batch = jnp.asarray(np.stack(starts[:5]), jnp.int32)
+    want = jax.vmap(lambda s: ga._descend_path_xla(dist, s, 30))(batch)
+    got = jax.jit(jax.vmap(lambda s: native.descend_path(dist, s, 30)))(batch)
+    assert bool(jnp.array_equal(got, want))
+
+
+def test_descend_unreachable_stays_put():
+    dist = jnp.full((5, 5, 5), INF)
+    path = native.descend_path(dist, jnp.array([2, 2, 2]), 4)
+    assert np.all(np.asarray(path) == 2)
+
+
+@pytest.mark.parametrize("shape", [(40, 40, 16), (5, 7, 1), (1, 1, 1), (3, 2, 9)])
+def test_dilate_equal_jax(shape):
+    occ = jnp.asarray(np.random.default_rng(0).uniform(size=shape) > 0.95)
+    want = dp._dilate_cube3_xla(occ)
+    assert bool(jnp.array_equal(native.dilate_cube3(occ), want))
+    assert bool(jnp.array_equal(jax.vmap(native.dilate_cube3)(occ[None])[0], want))
+
+
+def test_bad_shapes_raise_before_the_call():
+    with pytest.raises(ValueError, match="free"):
+        native.sweep_to_fixed_point(jnp.ones((4, 4), bool), jnp.zeros((4, 4)), jnp.zeros((4, 4)),
+                                    4, False)  # fmt: skip
+    with pytest.raises(ValueError, match="seed"):
+        native.sweep_to_fixed_point(jnp.ones((4, 4, 4), bool), jnp.zeros((4, 4, 3)),
+                                    jnp.zeros((4, 4, 4)), 4, False)  # fmt: skip
+    with pytest.raises(ValueError, match="start"):
+        native.descend_path(jnp.zeros((4, 4, 4)), jnp.zeros((2,), jnp.int32), 3)
+    with pytest.raises(ValueError, match="n_steps"):
+        native.descend_path(jnp.zeros((4, 4, 4)), jnp.zeros((3,), jnp.int32), 0)
+
+
+def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
+    """A fresh cache directory gets the library compiled; GOFLOCK_NATIVE=0 runs pure JAX."""
+    code = (
+        "import jax.numpy as jnp; from goflock_jax import grid_astar as ga, native; "
+        "d = ga.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
+        "print(native.available(), float(d[5, 5, 2]))"
+    )
+    env = dict(os.environ, GOFLOCK_NATIVE_CACHE=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    flag, value = out.stdout.split()
+    assert flag == "True"
+    assert abs(float(value) - (2 * np.sqrt(3) + 3 * np.sqrt(2))) < 1e-5  # 2 cube + 3 face diagonals
+    assert list(tmp_path.glob("libgoflock_wavefront_*.so"))
+    env["GOFLOCK_NATIVE"] = "0"
+    off = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert off.returncode == 0, off.stderr
+    assert off.stdout.split() == ["False", value]
