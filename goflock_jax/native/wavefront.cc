@@ -170,7 +170,8 @@ GF_INLINE int32_t bellman_row(
 GF_INLINE bool bellman(float* __restrict d, const float* __restrict seed, const Grid& g,
                        Scratch& s) {
   const int64_t X = g.nx, Y = g.ny, Z = g.nz, PY = Y + 2, PZ = Z + 2;
-  s.pad.assign((X + 2) * PY * PZ, kInf);
+  if (s.pad.size() != static_cast<size_t>((X + 2) * PY * PZ))  // its border stays +inf
+    s.pad.assign((X + 2) * PY * PZ, kInf);
   float* __restrict p = s.pad.data();
   const float* __restrict wall = s.wall.data();
   for (int64_t i = 0; i < X; ++i)
@@ -219,11 +220,11 @@ __attribute__((target_clones("avx512f", "avx2", "default"))) void solve(
   auto* wall_bits = reinterpret_cast<uint32_t*>(s.wall.data());
   const auto* fr_bytes = reinterpret_cast<const uint8_t*>(fr);
   for (int64_t c = 0; c < n; ++c) wall_bits[c] = (1u - fr_bytes[c]) * 0x7f800000u;
-  transpose(s.wall.data(), s.wall_t.data(), cols, g.nz);
   for (int64_t c = 0; c < n; ++c) d[c] = vmax(vmin(seed[c], init[c]), s.wall[c]);
   bool conv = check_init ? bellman(d, seed, g, s) : false;
   int32_t r = 0;
   while (!conv && r < max_rounds) {
+    if (r == 0) transpose(s.wall.data(), s.wall_t.data(), cols, g.nz);  // the Z sweeps' walls
     sweep_round(d, g, s);
     conv = bellman(d, seed, g, s);
     ++r;
