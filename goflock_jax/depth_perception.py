@@ -91,8 +91,8 @@ world and the noise enters as a wrong believed position (as in the known mode); 
 smearing of a map fused at noisy poses is not modelled (that would need the true pose too).
 
 Memory (default window 40 x 40 x 16 = 25 600 voxels): per drone, log-odds f32 100 KiB, last
-distance field f32 100 KiB, last free mask bool 25 KiB, plus 28 bytes of pose/heading: 225 KiB;
-per 9-drone scenario 2.0 MiB of state; transients of one update (depth image, projected voxel
+distance field f32 100 KiB, goal seeds f32 100 KiB, last free mask bool 25 KiB, plus 33 bytes
+of pose/heading/flags: 325 KiB; per 9-drone scenario 2.9 MiB of state; transients of one update (depth image, projected voxel
 indices, inflation, sweeps) are a few times the map per drone being updated.
 """
 
@@ -126,6 +126,9 @@ class DepthMaps:
     free      bool[M,X,Y,Z] last inflated free mask (warm-start validity)
     planned   bool[M]       dist/free hold a plan of this window
     rounds    int32[M]      sweep rounds of the last plan (diagnostics, benchmarks)
+    goal_seed f32[M,X,Y,Z]  the goal's seeds for this window before the free cells mask them
+                            (``grid_astar.goal_seed`` without ``free``): they change only when
+                            the window moves, so they are computed then, not every update
     """
 
     log_odds: jax.Array
@@ -136,6 +139,7 @@ class DepthMaps:
     free: jax.Array
     planned: jax.Array
     rounds: jax.Array
+    goal_seed: jax.Array
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,6 +155,12 @@ def window_origin(cfg: Config, p) -> jax.Array:
     cell = cfg.grid_cell
     idx = jnp.floor(jnp.asarray(p, jnp.float32) / cell).astype(jnp.int32) - _centre_cell(cfg)
     return idx.astype(jnp.float32) * cell
+
+
+def window_goal_seed(cfg: Config, world: World, origin) -> jax.Array:
+    """The goal's seeds f32[X,Y,Z] of the window at ``origin``, free cells not yet masked."""
+    goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cfg.grid_cell)
+    return grid_astar.goal_seed(cfg.map_shape, goal_cell)
 
 
 def _wrap(a):
@@ -287,20 +297,22 @@ def init(params: Params, cfg: Config, world: World, key) -> DepthMaps:
     m = starts.shape[0]
     shape = (m, *cfg.map_shape)
     to_goal = world.goal[None, :2] - starts[:, :2]
+    origin = jax.vmap(lambda p: window_origin(cfg, p))(starts)
     return DepthMaps(
         log_odds=jnp.zeros(shape, jnp.float32),
-        origin=jax.vmap(lambda p: window_origin(cfg, p))(starts),
+        origin=origin,
         yaw=jnp.arctan2(to_goal[:, 1], to_goal[:, 0]),
         w1=jnp.broadcast_to(world.goal.astype(jnp.float32), (m, 3)),
         dist=jnp.full(shape, jnp.inf, jnp.float32),
         free=jnp.ones(shape, bool),
         planned=jnp.zeros((m,), bool),
         rounds=jnp.zeros((m,), jnp.int32),
+        goal_seed=jax.vmap(lambda o: window_goal_seed(cfg, world, o))(origin),
     )
 
 
-def move_window(cfg: Config, log_odds, origin, p):
-    """Step 2 (window hysteresis) for one drone: (log_odds, origin, moved bool[]).
+def move_window(cfg: Config, world: World, log_odds, origin, goal_seed, p):
+    """Step 2 (window hysteresis) for one drone: (log_odds, origin, goal_seed, moved bool[]).
 
     A ``lax.cond``: in a scenario-by-scenario loop (``Config.scenario_loop``) the grid is only
     shifted for the drones whose window moves (at 2 m/s at most every fifth update: the window
@@ -310,14 +322,15 @@ def move_window(cfg: Config, log_odds, origin, p):
     margin = np.minimum(cfg.recenter_margin, _centre_cell(cfg) - 1)
     move = jnp.any(jnp.abs(here) > margin)
 
-    def shift(grid):
+    def shift(window):
+        log_odds, origin, _ = window
         moved = occ_lib.recenter(
-            occ_lib.VoxelGrid(*grid, cell), grid[1] + here.astype(jnp.float32) * cell
+            occ_lib.VoxelGrid(log_odds, origin, cell), origin + here.astype(jnp.float32) * cell
         )
-        return moved.log_odds, moved.origin
+        return moved.log_odds, moved.origin, window_goal_seed(cfg, world, moved.origin)
 
-    log_odds, origin = jax.lax.cond(move, shift, lambda grid: grid, (log_odds, origin))
-    return log_odds, origin, move
+    window = (log_odds, origin, goal_seed)
+    return (*jax.lax.cond(move, shift, lambda window: window, window), move)
 
 
 def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_rot=None):
@@ -341,8 +354,8 @@ def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, bod
     return log_odds, yaw
 
 
-def _plan(params, cfg: Config, world: World, origin, p, log_odds, free_prev, dist_prev, planned,
-          moved):  # fmt: skip
+def _plan(params, cfg: Config, world: World, origin, p, log_odds, goal_seed, free_prev, dist_prev,
+          planned, moved):  # fmt: skip
     """Steps 5-7 for one drone (``moved``: its window moved in this update): returns
     (free, dist, rounds, converged, Percept)."""
     cell = cfg.grid_cell
@@ -351,8 +364,10 @@ def _plan(params, cfg: Config, world: World, origin, p, log_odds, free_prev, dis
     delta = jax.lax.stop_gradient(params.delta)
     free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells)
     # 6. plan
+    # = grid_astar.goal_seed(shape, goal_cell, free): a goal in the window seeds its cell even if
+    # blocked, boundary seeds only where free
     goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cell)
-    seed = grid_astar.goal_seed(cfg.map_shape, goal_cell, free)
+    seed = jnp.where(free | grid_astar._inside(cfg.map_shape, goal_cell), goal_seed, jnp.inf)
     if cfg.warm_start:
         warm = planned & ~moved & ~occ_lib.any_true(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
@@ -390,8 +405,8 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     pos = jax.lax.stop_gradient(pos.astype(jnp.float32))
     vel = jax.lax.stop_gradient(vel.astype(jnp.float32))
     keys = jax.random.split(key, m)
-    log_odds, origin, moved = jax.lax.map(
-        lambda x: move_window(cfg, *x), (state.log_odds, state.origin, pos)
+    log_odds, origin, goal_seed, moved = jax.lax.map(
+        lambda x: move_window(cfg, world, *x), (state.log_odds, state.origin, state.goal_seed, pos)
     )
     rows = (log_odds, origin, state.yaw, state.w1)
     # Sensing (steps 1, 3, 4) vmapped over the drones: rendering and fusion are straight-line
@@ -407,10 +422,12 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     log_odds, yaw = sensed
     free, dist, rounds, converged, percepts = jax.lax.map(
         lambda x: _plan(params, cfg, world, *x),
-        (origin, pos, log_odds, state.free, state.dist, state.planned, moved),
+        (origin, pos, log_odds, goal_seed, state.free, state.dist, state.planned, moved),
     )
     planned = jnp.ones((m,), bool)
-    new_state = DepthMaps(log_odds, origin, yaw, percepts.w1, dist, free, planned, rounds)
+    new_state = DepthMaps(
+        log_odds, origin, yaw, percepts.w1, dist, free, planned, rounds, goal_seed
+    )
     return jax.lax.stop_gradient((new_state, percepts, jnp.all(converged)))
 
 
@@ -430,5 +447,5 @@ def depth_images(cfg: Config, world: World, state: DepthMaps, pos, key=None) -> 
 def memory_bytes(cfg: Config, n_agents: int) -> dict[str, int]:
     """State bytes of the backend: per drone and per scenario."""
     n = math.prod(cfg.map_shape)
-    per_drone = 4 * n + 4 * n + n + 4 * (3 + 1 + 3) + 1 + 4
+    per_drone = 4 * n + 4 * n + n + 4 * n + 4 * (3 + 1 + 3) + 1 + 4
     return {"per_drone": per_drone, "per_scenario": per_drone * n_agents}

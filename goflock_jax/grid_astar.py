@@ -433,6 +433,11 @@ def _descend_path_xla(dist, start, n_steps: int):
 LOS_CHUNK = 4  # path cells tested for line of sight per step of _first_hidden's loop
 
 
+def _n_distinct(pathf):
+    """Number of distinct cells of a descent path f32[n,3] (its stopped tail repeats one)."""
+    return 1 + jnp.sum(jnp.any(pathf[1:] != pathf[:-1], axis=-1))
+
+
 def _first_hidden(los, pathf):
     """Index of the first path cell (rows of ``pathf`` f32[n,3]) that ``los`` does not see, n if
     it sees them all: the length of the visible prefix.
@@ -443,7 +448,7 @@ def _first_hidden(los, pathf):
     n (the same answer as testing every cell).
     """
     n = pathf.shape[0]
-    n_distinct = 1 + jnp.sum(jnp.any(pathf[1:] != pathf[:-1], axis=-1))
+    n_distinct = _n_distinct(pathf)
     lanes = jnp.arange(LOS_CHUNK)
 
     def cond(state):
@@ -489,15 +494,26 @@ def select_w1(
     start = jnp.clip(nearest_cell(agent), 0, shape - 1)
     in_obstacle = ~free[start[0], start[1], start[2]]
 
-    def los(target):
+    def skip_of(target):
         length = jnp.sqrt(jnp.sum((target - agent) ** 2))
-        skip = jnp.where(in_obstacle, skip_cells / jnp.maximum(length, 1e-6), 0.0)
-        return line_of_sight(free, agent, target, n_los_samples, skip)
+        return jnp.where(in_obstacle, skip_cells / jnp.maximum(length, 1e-6), 0.0)
 
-    goal_visible = _inside(free.shape, goal) & los(goal)
+    def los(target):
+        return line_of_sight(free, agent, target, n_los_samples, skip_of(target))
+
     path = descend_path(dist, start, n_steps)
     pathf = path.astype(jnp.float32)
-    k = jnp.maximum(_first_hidden(los, pathf) - 1, 1)
+    if native.available() and n_los_samples >= 2:  # the same samples in C++, cell by cell
+        t = jnp.linspace(0.0, 1.0, n_los_samples, dtype=jnp.float32)
+        hidden_goal = native.first_hidden(free, agent, goal[None], skip_of(goal)[None], t, 1)
+        goal_los = hidden_goal == 1
+        first = native.first_hidden(
+            free, agent, pathf, jax.vmap(skip_of)(pathf), t, _n_distinct(pathf)
+        )
+    else:
+        goal_los, first = los(goal), _first_hidden(los, pathf)
+    goal_visible = _inside(free.shape, goal) & goal_los
+    k = jnp.maximum(first - 1, 1)
     end = path[-1]
     path_found = jnp.isfinite(dist[end[0], end[1], end[2]])
     w1 = jnp.where(goal_visible | ~path_found, goal, pathf[k])

@@ -37,6 +37,7 @@ TARGETS = {
     "goflock_sweep_to_fixed_point": "GoflockSweepToFixedPoint",
     "goflock_descend_path": "GoflockDescendPath",
     "goflock_dilate_cube3": "GoflockDilateCube3",
+    "goflock_first_hidden": "GoflockFirstHidden",
 }
 FLAGS = ("-O3", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
 
@@ -182,3 +183,24 @@ def dilate_cube3(occ):
         vmap_method="broadcast_all",
     )  # fmt: skip
     return call(occ)
+
+
+def first_hidden(free, agent, targets, skip, t, n_test):
+    """Index int32[] of the first of ``targets[:n_test]`` not in line of sight of ``agent``,
+    ``len(targets)`` if all are: ``grid_astar.line_of_sight(free, agent, targets[i],
+    len(t), skip[i])`` tested in order. free bool[X,Y,Z], agent f32[3], targets f32[n,3],
+    skip f32[n], t f32[S] (the sample fractions, ``jnp.linspace(0, 1, S)``), n_test int32[]."""
+    free = jnp.asarray(free, bool)
+    agent, targets, skip, t = (jnp.asarray(x, jnp.float32) for x in (agent, targets, skip, t))
+    if free.ndim != 3 or agent.shape != (3,) or targets.ndim != 2 or targets.shape[1] != 3:
+        raise ValueError(
+            f"first_hidden: free [X, Y, Z], agent [3], targets [n, 3], got {free.shape}, "
+            f"{agent.shape}, {targets.shape}"
+        )
+    if skip.shape != targets.shape[:1] or t.ndim != 1:
+        raise ValueError(f"first_hidden: skip [n] and t [S], got {skip.shape}, {t.shape}")
+    _require()
+    call = jax.ffi.ffi_call(
+        "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method="broadcast_all"
+    )
+    return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32))

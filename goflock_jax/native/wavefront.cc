@@ -394,6 +394,61 @@ ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> 
   for (int64_t b = 0; b < batch; ++b) dilate3(in + b * n, g, o + b * n, tmp);
   return ffi::Error::Success();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Line of sight (JAX: grid_astar.line_of_sight / _first_hidden): sample s of a -> b is
+// a + t[s] (b - a), which XLA's CPU code computes as one fused multiply-add (std::fma here),
+// rounded to its nearest cell floor(p + 0.5); cells outside the grid and samples with
+// t < skip count as free.
+
+bool line_of_sight(const uint8_t* free, const Grid& g, const float* a, const float* b, float skip,
+                   const float* t, int64_t n_samples) {
+  const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+  const int64_t dims[3] = {g.nx, g.ny, g.nz};
+  for (int64_t s = 0; s < n_samples; ++s) {
+    if (t[s] < skip) continue;
+    int64_t c[3];
+    bool inside = true;
+    for (int k = 0; k < 3; ++k) {
+      c[k] = static_cast<int64_t>(std::floor(std::fma(t[s], ab[k], a[k]) + 0.5f));
+      inside &= c[k] >= 0 && c[k] < dims[k];
+    }
+    if (inside && !free[(c[0] * g.ny + c[1]) * g.nz + c[2]]) return false;
+  }
+  return true;
+}
+
+// Index of the first of targets[0 .. n_test) not in line of sight of `agent`, else n_targets.
+ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
+                       ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
+                       ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test,
+                       ffi::ResultBuffer<ffi::S32> first) {
+  const auto dims = free.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
+  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  const int64_t n = g.nx * g.ny * g.nz;
+  const int64_t batch = n > 0 ? static_cast<int64_t>(free.element_count()) / n : 0;
+  const auto tdims = targets.dimensions();
+  const int64_t n_targets = tdims[tdims.size() - 2];
+  const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
+  for (int64_t b = 0; b < batch; ++b) {
+    const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + b * n;
+    const float* ag = agent.typed_data() + 3 * b;
+    const float* tg = targets.typed_data() + 3 * n_targets * b;
+    const float* sk = skip.typed_data() + n_targets * b;
+    const float* ts = t.typed_data() + n_samples * b;
+    const int64_t m = std::min<int64_t>(n_test.typed_data()[b], n_targets);
+    int32_t hidden = static_cast<int32_t>(n_targets);
+    for (int64_t i = 0; i < m; ++i)
+      if (!line_of_sight(fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
+        hidden = static_cast<int32_t>(i);
+        break;
+      }
+    first->typed_data()[b] = hidden;
+  }
+  return ffi::Error::Success();
+}
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockSweepToFixedPoint, SweepToFixedPoint,
@@ -415,3 +470,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDescendPath, DescendPath,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDilateCube3, DilateCube3,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFirstHidden, FirstHidden,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
