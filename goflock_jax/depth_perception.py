@@ -77,13 +77,15 @@ noise" below). Per drone, one update does:
    range the drone follows w1, which in open space lies on the straight line to the goal at the
    window's edge, so nothing is lost. Everything returned is ``stop_gradient``-ed.
 
-Loops over the drones: steps 1, 3 and 4 are ``vmap``-ed (straight-line array work that
-vectorises), the window shift (2) and steps 5-7 run one drone after another (``lax.map``), so
-each drone's ``lax.cond``s and sweep rounds cost only what that drone needs (under ``vmap``
-every drone would pay for the slowest), and the inflation reads the fused map as stored
-instead of XLA fusing (recomputing) the fusion into each of the dilation's reads. Either way
-gives the same numbers. On the CPU the wavefront sweeps, the path descent and the 3 x 3 x 3
-dilation run as compiled C++ kernels (``goflock_jax.native``; the same numbers bit for bit).
+Loops over the drones: steps 1 and 3-5 and the planner's inputs are ``vmap``-ed (straight-line
+array work that vectorises), the window shift (2) and the percept (7) run one drone after
+another (``lax.map``), so each drone's ``lax.cond``s cost only what that drone needs (under
+``vmap`` they become selects that run both branches). On the CPU the wavefront sweeps (6),
+the path descent, the line-of-sight tests and the 3 x 3 x 3 dilation run as compiled C++
+kernels (``goflock_jax.native``: the same numbers bit for bit); the sweep kernel solves each
+drone of the batch on its own, with its own rounds. Without the kernels the pure-JAX sweeps go
+one drone after another (under ``vmap`` every drone would sweep as many rounds as the
+slowest). Either way gives the same numbers.
 
 Pose noise (``Config.pos_noise_std``) is applied by ``sim`` before the backend sees ``pos``: the
 image is rendered from and fused at the same believed pose, so the map stays registered to the
@@ -92,8 +94,9 @@ smearing of a map fused at noisy poses is not modelled (that would need the true
 
 Memory (default window 40 x 40 x 16 = 25 600 voxels): per drone, log-odds f32 100 KiB, last
 distance field f32 100 KiB, goal seeds f32 100 KiB, last free mask bool 25 KiB, plus 33 bytes
-of pose/heading/flags: 325 KiB; per 9-drone scenario 2.9 MiB of state; transients of one update (depth image, projected voxel
-indices, inflation, sweeps) are a few times the map per drone being updated.
+of pose/heading/flags: 325 KiB; per 9-drone scenario 2.9 MiB of state; transients of one
+update (depth image, projected voxel indices, inflation, sweeps) are a few times the map per
+drone being updated.
 """
 
 from __future__ import annotations
@@ -354,18 +357,17 @@ def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, bod
     return log_odds, yaw
 
 
-def _plan(params, cfg: Config, world: World, origin, p, log_odds, goal_seed, free_prev, dist_prev,
-          planned, moved):  # fmt: skip
-    """Steps 5-7 for one drone (``moved``: its window moved in this update): returns
-    (free, dist, rounds, converged, Percept)."""
+def _plan_inputs(params, cfg: Config, world: World, origin, log_odds, goal_seed, free_prev,
+                 dist_prev, planned, moved):  # fmt: skip
+    """Step 5 and the planner's inputs for one drone (``moved``: its window moved in this
+    update): returns (occupied, free, seed, init, warm)."""
     cell = cfg.grid_cell
     occupied = log_odds > 0.0
     # 5. inflation
     delta = jax.lax.stop_gradient(params.delta)
     free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells)
-    # 6. plan
-    # = grid_astar.goal_seed(shape, goal_cell, free): a goal in the window seeds its cell even if
-    # blocked, boundary seeds only where free
+    # 6. = grid_astar.goal_seed(shape, goal_cell, free): a goal in the window seeds its cell
+    # even if blocked, boundary seeds only where free
     goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cell)
     seed = jnp.where(free | grid_astar._inside(cfg.map_shape, goal_cell), goal_seed, jnp.inf)
     if cfg.warm_start:
@@ -373,9 +375,7 @@ def _plan(params, cfg: Config, world: World, origin, p, log_odds, goal_seed, fre
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
         warm, init_d = jnp.bool_(False), jnp.full(cfg.map_shape, jnp.inf, jnp.float32)
-    dist, converged, rounds = plan_distance(free, seed, init_d, cfg.wavefront_rounds, warm)
-    percept = _percept(cfg, world, origin, p, occupied, free, dist)
-    return free, dist, rounds, converged, percept
+    return occupied, free, seed, init_d, warm
 
 
 def _percept(cfg, world, origin, p, occupied, free, dist):
@@ -409,10 +409,7 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
         lambda x: move_window(cfg, world, *x), (state.log_odds, state.origin, state.goal_seed, pos)
     )
     rows = (log_odds, origin, state.yaw, state.w1)
-    # Sensing (steps 1, 3, 4) vmapped over the drones: rendering and fusion are straight-line
-    # array work that vectorises well. Inflation, planning and the percept one drone after
-    # another (lax.map): each drone's sweep rounds (while_loop) and lax.conds then cost only what
-    # that drone needs, where vmap would run every drone for as many rounds as the slowest.
+    # Sensing (steps 1, 3, 4) vmapped over the drones (see the module docstring on the loops).
     xs = (rows, jnp.arange(m), pos, vel, keys)
     if rot is None:
         sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4]))(*xs)
@@ -420,10 +417,19 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
         sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4], x[5]))(*xs, rot)
     log_odds, yaw = sensed
-    free, dist, rounds, converged, percepts = jax.lax.map(
-        lambda x: _plan(params, cfg, world, *x),
-        (origin, pos, log_odds, goal_seed, state.free, state.dist, state.planned, moved),
+    plan_in = (origin, log_odds, goal_seed, state.free, state.dist, state.planned, moved)
+    occupied, free, seed, init_d, warm = jax.vmap(lambda *x: _plan_inputs(params, cfg, world, *x))(
+        *plan_in
     )
+    # 6. The native kernel solves each drone on its own (its own rounds) in one batched call;
+    # the pure-JAX sweeps go one drone after another (under vmap each would run as many rounds
+    # as the slowest).
+    plan = jax.vmap if native.available() else lambda f: lambda *x: jax.lax.map(lambda y: f(*y), x)
+    dist, converged, rounds = plan(
+        lambda f, s, i, w: plan_distance(f, s, i, cfg.wavefront_rounds, w)
+    )(free, seed, init_d, warm)
+    # 7. One drone after another: each drone's lax.conds cost only what that drone needs.
+    percepts = jax.lax.map(lambda x: _percept(cfg, world, *x), (origin, pos, occupied, free, dist))
     planned = jnp.ones((m,), bool)
     new_state = DepthMaps(
         log_odds, origin, yaw, percepts.w1, dist, free, planned, rounds, goal_seed
