@@ -1,10 +1,12 @@
-"""Benchmark the wavefront planner: slab sweeps (goflock_jax.grid_astar) vs plain Jacobi.
+"""Benchmark the wavefront planner: native kernel vs pure-JAX slab sweeps vs plain Jacobi.
 
 Prints plans/s for vmapped batches of 1 and 64 on random-clutter grids of the local-window size
-(40x40x16) and the known-map size (96x64x12), for the slab-sweep solver and a plain 26-shift
-Jacobi reference in the same run, and their ratio. Single core by default (``--threads N`` to
-change), so the figures are comparable with the prototype's (Jacobi ~120, sweeps ~400 plans/s on
-40x40x16, batch 1). Each figure is the best of ``--reps`` timed calls after a warm-up.
+(40x40x16) and the known-map size (96x64x12), for the slab sweeps as the native C++ kernel
+(``goflock_jax.native``, what ``grid_astar`` runs on the CPU) and in pure JAX, and a plain
+26-shift Jacobi reference, in the same run, with their ratios. Single core by default
+(``--threads N`` to change), so the figures are comparable with the prototype's (Jacobi ~120,
+sweeps ~400 plans/s on 40x40x16, batch 1). Each figure is the best of ``--reps`` timed calls
+after a warm-up.
 
     python bench/wavefront.py [--threads 1] [--reps 5] [--batches 1,64]
 """
@@ -59,6 +61,7 @@ def main():
     import numpy as np
 
     from goflock_jax import grid_astar as ga
+    from goflock_jax import native
 
     def make_batch(shape, b, seed):
         rng = np.random.default_rng(seed)
@@ -75,7 +78,17 @@ def main():
             seeds.append(seed)
         return jnp.asarray(np.stack(frees)), jnp.asarray(np.stack(seeds))
 
-    solvers = {"sweeps": lambda f, s: ga.wavefront_from_seeds(f, s, 32)}
+    def jax_sweeps(f, s):  # the pure-JAX slab sweeps (what runs without the native kernel)
+        free = f | jnp.isfinite(s)
+        d, conv, rounds = ga._sweep_to_fixed_point_xla(
+            free, s, jnp.full(f.shape, jnp.inf), 32, False
+        )
+        return ga.WavefrontResult(dist=d, converged=conv, rounds=rounds)
+
+    solvers = {}
+    if native.available():
+        solvers["native"] = lambda f, s: ga.wavefront_from_seeds(f, s, 32)
+    solvers["sweeps"] = jax_sweeps
     if not args.no_jacobi:
         solvers["jacobi"] = lambda f, s: ga.wavefront_jacobi(f, s, 1024)
 
@@ -104,6 +117,12 @@ def main():
                     f" converged {bool(np.all(np.asarray(out.converged)))})"
                 )
                 sys.stdout.flush()
+            if "native" in rates:
+                same = np.array_equal(dists["native"], dists["sweeps"])
+                print(
+                    f"{shape_s:>10} batch {b:>3}  ratio native/sweeps = "
+                    f"{rates['native'] / rates['sweeps']:.2f}x (bit-equal distances: {same})"
+                )
             if "jacobi" in rates:
                 same = np.allclose(dists["sweeps"], dists["jacobi"], rtol=1e-5, atol=0)
                 print(

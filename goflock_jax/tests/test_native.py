@@ -1,4 +1,5 @@
-"""The native (C++, XLA FFI) planner kernels against their pure-JAX references, bit for bit."""
+"""The native (C++, XLA FFI) planner kernels against their pure-JAX references, bit for bit,
+and the depth backend with and without them."""
 
 import os
 import subprocess
@@ -135,6 +136,31 @@ def test_dilate_equal_jax(shape):
     assert bool(jnp.array_equal(jax.vmap(native.dilate_cube3)(occ[None])[0], want))
 
 
+def test_first_hidden_equals_jax_line_of_sight():
+    """Segments from random agents to random targets (some outside the grid, some with a skipped
+    start): the first hidden target and each single test agree with grid_astar.line_of_sight."""
+    rng = np.random.default_rng(5)
+    mismatches = 0
+    for _ in range(25):
+        shape = tuple(int(s) for s in rng.integers(6, 30, 3))
+        free = jnp.asarray(rng.uniform(size=shape) > rng.uniform(0.0, 0.3))
+        n = 61
+        t = jnp.linspace(0.0, 1.0, n, dtype=jnp.float32)
+        agent = jnp.asarray(rng.uniform(-1, np.array(shape), 3), jnp.float32)
+        targets = jnp.asarray(rng.uniform(-3, np.array(shape) + 3, (12, 3)), jnp.float32)
+        skip = jnp.asarray(np.where(rng.uniform(size=12) < 0.3, rng.uniform(0, 0.5, 12), 0.0),
+                           jnp.float32)  # fmt: skip
+        los = jax.jit(jax.vmap(lambda b, s, f=free, a=agent: ga.line_of_sight(f, a, b, n, s)))
+        vis = np.asarray(los(targets, skip))
+        for n_test in (12, 5):
+            hidden = np.flatnonzero(~vis[:n_test])
+            want = int(hidden[0]) if hidden.size else 12
+            mismatches += int(native.first_hidden(free, agent, targets, skip, t, n_test)) != want
+        one = jax.vmap(lambda b, s: native.first_hidden(free, agent, b[None], s[None], t, 1))
+        mismatches += int(np.sum((np.asarray(one(targets, skip)) == 1) != vis))
+    assert mismatches == 0
+
+
 def test_bad_shapes_raise_before_the_call():
     with pytest.raises(ValueError, match="free"):
         native.sweep_to_fixed_point(jnp.ones((4, 4), bool), jnp.zeros((4, 4)), jnp.zeros((4, 4)),
@@ -146,6 +172,11 @@ def test_bad_shapes_raise_before_the_call():
         native.descend_path(jnp.zeros((4, 4, 4)), jnp.zeros((2,), jnp.int32), 3)
     with pytest.raises(ValueError, match="n_steps"):
         native.descend_path(jnp.zeros((4, 4, 4)), jnp.zeros((3,), jnp.int32), 0)
+    with pytest.raises(ValueError, match="targets"):
+        native.first_hidden(jnp.ones((4, 4, 4), bool), jnp.zeros(3), jnp.zeros((5, 2)),
+                            jnp.zeros(5), jnp.linspace(0, 1, 9), 5)  # fmt: skip
+    with pytest.raises(ValueError, match="occ"):
+        native.dilate_cube3(jnp.ones((4, 4), bool))
 
 
 def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
@@ -166,3 +197,26 @@ def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
     off = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert off.returncode == 0, off.stderr
     assert off.stdout.split() == ["False", value]
+
+
+def test_depth_rollout_same_with_and_without_kernels(monkeypatch):
+    """A depth-perception flight past a wall: bit for bit the same trajectory on both paths."""
+    import dataclasses
+
+    from goflock_jax import sim
+    from goflock_jax.tests import test_depth_perception as tdp
+
+    cfg = dataclasses.replace(tdp.CFG, t_max=2.0)
+    world = tdp.make([tdp.wall_box(x=3.0), tdp.far_box()], tdp.STARTS, [8.0, 0.5, 2.0])
+
+    def fly():  # a fresh trace each time: the path is chosen while tracing
+        run = jax.jit(lambda w, k: sim.rollout(tdp.PARAMS, cfg, w, k))
+        return run(world, jax.random.PRNGKey(3))
+
+    with_kernels = fly()
+    monkeypatch.setattr(native, "available", lambda: False)
+    without = fly()
+    for a, b in zip(jax.tree.leaves(with_kernels), jax.tree.leaves(without), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    moved = np.linalg.norm(np.asarray(with_kernels.pos[-1] - world.starts), axis=-1)
+    assert np.all(moved > 0.5)
