@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from goflock_jax import native
 from goflock_jax import raycast_depth as rd
 from goflock_jax.types import pytree_dataclass
 
@@ -308,9 +309,12 @@ def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None
     ``max_columns`` is given and at most that many (x, y) columns hold an occupied voxel, over
     those columns only (listed in flat order, so the same voxel wins the same ties, and each
     distance is the same float sum: the same answer for a fraction of the work; a forest
-    window has ~200 of 1 600 such columns).
+    window has ~200 of 1 600 such columns). On the CPU the native kernel runs the same sums
+    over the occupied voxels only (``goflock_jax.native``; the same indices, tested).
     """
     gx, gy, gz = _axis_terms(q, origin, cell, occ.shape, surface)
+    if native.available():  # the same sums over the occupied voxels only, in C++
+        return native.nearest_voxels(occ, gx, gy, gz)
     nx, ny, nz = occ.shape
 
     def nearest(d2_of, occ_mask):  # d2_of(n) -> [..., n] for the first n samples

@@ -38,6 +38,7 @@ TARGETS = {
     "goflock_descend_path": "GoflockDescendPath",
     "goflock_dilate_cube3": "GoflockDilateCube3",
     "goflock_first_hidden": "GoflockFirstHidden",
+    "goflock_nearest_voxels": "GoflockNearestVoxels",
 }
 FLAGS = ("-O3", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
 
@@ -204,3 +205,21 @@ def first_hidden(free, agent, targets, skip, t, n_test):
         "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method="broadcast_all"
     )
     return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32))
+
+
+def nearest_voxels(occ, gx, gy, gz):
+    """Native twin of ``occupancy._nearest_voxels`` from its per-axis terms: occ bool[X,Y,Z],
+    gx f32[X,n], gy f32[Y,n], gz f32[Z,n] (squared distances of each slab to each of n query
+    points) -> (v_first, v_any) int32[] flat indices (first on ties, 0 if nothing occupied)."""
+    occ = jnp.asarray(occ, bool)
+    gx, gy, gz = (jnp.asarray(x, jnp.float32) for x in (gx, gy, gz))
+    n = gx.shape[-1]
+    if occ.ndim != 3 or tuple(x.shape for x in (gx, gy, gz)) != tuple((s, n) for s in occ.shape):
+        raise ValueError(
+            f"nearest_voxels: occ [X, Y, Z] and terms [X, n], [Y, n], [Z, n], got {occ.shape}, "
+            f"{gx.shape}, {gy.shape}, {gz.shape}"
+        )
+    _require()
+    out = jax.ShapeDtypeStruct((), jnp.int32)
+    call = jax.ffi.ffi_call("goflock_nearest_voxels", (out, out), vmap_method="broadcast_all")
+    return call(occ, gx, gy, gz)

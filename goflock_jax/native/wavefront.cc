@@ -449,6 +449,56 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
   }
   return ffi::Error::Success();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Nearest occupied voxels (JAX: occupancy._nearest_voxels): the squared distance of voxel
+// (i, j, k) to query point s is (gx[i, s] + gy[j, s]) + gz[k, s] from the per-axis terms; the
+// first flat index of the minimum over voxels of d(v, 0) and of min_s d(v, s). Occupied voxels
+// only; 0 when there is none.
+
+ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
+                         ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> gz,
+                         ffi::ResultBuffer<ffi::S32> v_first, ffi::ResultBuffer<ffi::S32> v_any) {
+  const auto dims = occ.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
+  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  const int64_t n = g.nx * g.ny * g.nz;
+  const int64_t batch = n > 0 ? static_cast<int64_t>(occ.element_count()) / n : 0;
+  const auto qdims = gx.dimensions();
+  const int64_t nq = qdims[qdims.size() - 1];
+  thread_local std::vector<float> row;
+  row.resize(nq);
+  for (int64_t b = 0; b < batch; ++b) {
+    const auto* o = reinterpret_cast<const uint8_t*>(occ.typed_data()) + b * n;
+    const float* ax = gx.typed_data() + b * g.nx * nq;
+    const float* ay = gy.typed_data() + b * g.ny * nq;
+    const float* az = gz.typed_data() + b * g.nz * nq;
+    float best_first = kInf, best_any = kInf;
+    int32_t arg_first = 0, arg_any = 0;
+    for (int64_t i = 0; i < g.nx; ++i)
+      for (int64_t j = 0; j < g.ny; ++j) {
+        const uint8_t* col = o + (i * g.ny + j) * g.nz;
+        bool any = false;
+        for (int64_t k = 0; k < g.nz; ++k) any |= col[k] != 0;
+        if (!any) continue;
+        for (int64_t s = 0; s < nq; ++s) row[s] = ax[i * nq + s] + ay[j * nq + s];
+        for (int64_t k = 0; k < g.nz; ++k) {
+          if (!col[k]) continue;
+          const float* zk = az + k * nq;
+          const float d0 = row[0] + zk[0];
+          float dmin = d0;
+          for (int64_t s = 1; s < nq; ++s) dmin = vmin(dmin, row[s] + zk[s]);
+          const auto v = static_cast<int32_t>((i * g.ny + j) * g.nz + k);
+          if (d0 < best_first) best_first = d0, arg_first = v;
+          if (dmin < best_any) best_any = dmin, arg_any = v;
+        }
+      }
+    v_first->typed_data()[b] = arg_first;
+    v_any->typed_data()[b] = arg_any;
+  }
+  return ffi::Error::Success();
+}
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockSweepToFixedPoint, SweepToFixedPoint,
@@ -479,4 +529,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFirstHidden, FirstHidden,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestVoxels, NearestVoxels,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());

@@ -140,25 +140,56 @@ def test_first_hidden_equals_jax_line_of_sight():
     """Segments from random agents to random targets (some outside the grid, some with a skipped
     start): the first hidden target and each single test agree with grid_astar.line_of_sight."""
     rng = np.random.default_rng(5)
-    mismatches = 0
+    mismatches, n = 0, 61
+    t = jnp.linspace(0.0, 1.0, n, dtype=jnp.float32)
     for _ in range(25):
         shape = tuple(int(s) for s in rng.integers(6, 30, 3))
         free = jnp.asarray(rng.uniform(size=shape) > rng.uniform(0.0, 0.3))
-        n = 61
-        t = jnp.linspace(0.0, 1.0, n, dtype=jnp.float32)
         agent = jnp.asarray(rng.uniform(-1, np.array(shape), 3), jnp.float32)
         targets = jnp.asarray(rng.uniform(-3, np.array(shape) + 3, (12, 3)), jnp.float32)
         skip = jnp.asarray(np.where(rng.uniform(size=12) < 0.3, rng.uniform(0, 0.5, 12), 0.0),
                            jnp.float32)  # fmt: skip
-        los = jax.jit(jax.vmap(lambda b, s, f=free, a=agent: ga.line_of_sight(f, a, b, n, s)))
-        vis = np.asarray(los(targets, skip))
+        los = jax.vmap(lambda b, s, f=free, a=agent: ga.line_of_sight(f, a, b, n, s))
+        vis = np.asarray(jax.jit(los)(targets, skip))
         for n_test in (12, 5):
             hidden = np.flatnonzero(~vis[:n_test])
             want = int(hidden[0]) if hidden.size else 12
             mismatches += int(native.first_hidden(free, agent, targets, skip, t, n_test)) != want
-        one = jax.vmap(lambda b, s: native.first_hidden(free, agent, b[None], s[None], t, 1))
+        one = jax.vmap(
+            lambda b, s, f=free, a=agent: native.first_hidden(f, a, b[None], s[None], t, 1)
+        )
         mismatches += int(np.sum((np.asarray(one(targets, skip)) == 1) != vis))
     assert mismatches == 0
+
+
+def test_nearest_voxels_equal_jax_whole_and_listed(monkeypatch):
+    """Sparse maps with full-height columns (trees) and lattice-aligned queries (many ties):
+    the same two voxel indices as the pure-JAX whole-window and listed-column searches."""
+    from goflock_jax import occupancy as oc
+
+    rng = np.random.default_rng(11)
+    cases = []
+    for trial in range(16):
+        shape = (40, 40, 16) if trial % 4 == 0 else tuple(int(s) for s in rng.integers(4, 20, 3))
+        occ = rng.uniform(size=shape) < rng.uniform(0.002, 0.05)
+        for _ in range(int(rng.integers(0, 6))):
+            occ[rng.integers(0, shape[0]), rng.integers(0, shape[1]), :] = True
+        origin = jnp.asarray(np.round(rng.uniform(-5, 5, 3)) * 0.5, jnp.float32)
+        a = origin + jnp.asarray(rng.integers(0, shape) * 0.5 + rng.choice([0, 0.25, 0.5], 3),
+                                 jnp.float32)  # fmt: skip
+        q = a + jnp.linspace(0.0, 1.0, 24)[:, None] * jnp.asarray(rng.uniform(-6, 6, 3),
+                                                                  jnp.float32)  # fmt: skip
+        cases.append((jnp.asarray(occ), origin, q, bool(trial % 2)))
+    got = []
+    for occ, origin, q, surface in cases:
+        gx, gy, gz = oc._axis_terms(q, origin, 0.5, occ.shape, surface)
+        got.append([int(v) for v in native.nearest_voxels(occ, gx, gy, gz)])
+    monkeypatch.setattr(native, "available", lambda: False)
+    for (occ, origin, q, surface), g in zip(cases, got, strict=True):
+        for max_columns in (None, occ.shape[0] * occ.shape[1] // 4):
+            search = jax.jit(lambda o, q, org=origin, s=surface, m=max_columns:
+                             oc._nearest_voxels(o, org, 0.5, q, s, m))  # fmt: skip
+            assert [int(v) for v in search(occ, q)] == g
 
 
 def test_bad_shapes_raise_before_the_call():
@@ -177,6 +208,9 @@ def test_bad_shapes_raise_before_the_call():
                             jnp.zeros(5), jnp.linspace(0, 1, 9), 5)  # fmt: skip
     with pytest.raises(ValueError, match="occ"):
         native.dilate_cube3(jnp.ones((4, 4), bool))
+    with pytest.raises(ValueError, match="terms"):
+        native.nearest_voxels(jnp.ones((4, 4, 4), bool), jnp.zeros((4, 3)), jnp.zeros((4, 3)),
+                              jnp.zeros((3, 3)))  # fmt: skip
 
 
 def test_builds_from_nothing_and_can_be_turned_off(tmp_path):

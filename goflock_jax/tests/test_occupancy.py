@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import scipy.ndimage
 
+from goflock_jax import native
 from goflock_jax import occupancy as oc
 from goflock_jax import raycast_depth as rd
 from goflock_jax.tests.test_raycast_depth import make_world, rays_f64
@@ -221,11 +222,19 @@ def np_dist_many(occ, origin, cell, q, surface):
     return np.linalg.norm(q[:, None] - pt, axis=-1).min(axis=1)
 
 
+@pytest.fixture(params=["native", "jax"])
+def kernels(request, monkeypatch):
+    """Run a test on the native kernels (where available) and on the pure-JAX path."""
+    if request.param == "jax":
+        monkeypatch.setattr(native, "available", lambda: False)
+    return request.param
+
+
 # max_columns: None = whole window; 40 >= the ~20 occupied columns of these maps = listed
 # columns; 5 = too few, falls back to the whole window.
 @pytest.mark.parametrize("max_columns", [None, 40, 5])
 @pytest.mark.parametrize("surface", [True, False])
-def test_nearest_occupied_equals_brute_force(surface, max_columns):
+def test_nearest_occupied_equals_brute_force(surface, max_columns, kernels):
     rng = np.random.default_rng(1)
     shape, cell, origin = (12, 10, 6), 0.5, np.array([-1.0, -2.0, 0.0])
     occ = rng.random(shape) < 0.03
@@ -252,7 +261,7 @@ def test_nearest_occupied_equals_brute_force(surface, max_columns):
 
 
 @pytest.mark.parametrize("max_columns", [None, 40, 5])
-def test_segment_nearest_occupied(max_columns):
+def test_segment_nearest_occupied(max_columns, kernels):
     rng = np.random.default_rng(2)
     shape, cell, origin = (12, 10, 6), 0.5, np.array([-1.0, -2.0, 0.0])
     occ = rng.random(shape) < 0.03
@@ -284,7 +293,7 @@ def test_segment_nearest_occupied(max_columns):
     assert float(d) == oc.FAR
 
 
-def test_listed_columns_pick_the_same_voxels_as_the_whole_window():
+def test_listed_columns_pick_the_same_voxels_as_the_whole_window(kernels):
     """Ties included: a lattice of equidistant voxels, queried from symmetric points."""
     shape, cell, origin = (10, 8, 6), 0.5, np.zeros(3, np.float32)
     occ = np.zeros(shape, bool)
