@@ -1,17 +1,24 @@
-// Native CPU kernel of grid_astar.sweep_to_fixed_point (XLA FFI custom call).
+// Native CPU kernels of the planner's loops (XLA FFI custom calls), each the twin of a JAX
+// function, with the same results bit for bit (goflock_jax/tests/test_native.py):
 //
-// The same algorithm as the JAX code, step for step: start from where(free, min(seed, init), inf),
-// optionally test it with one 26-neighbour Jacobi relaxation, then repeat {slab-sweep round,
-// Jacobi test} until the test changes nothing or max_rounds rounds have run. Every cell value is
-// computed from the same operands with the same float32 additions (1, sqrt 2, sqrt 3) and minima
-// as the JAX code (min(a, b) + c == min(a + c, b + c) exactly: rounding is monotone), so the
-// results are bit for bit those of the pure-JAX path; only the loops are compiled ahead (XLA's CPU
-// loops over a slab are not vectorised: ~2.3 ns per cell and step there).
+//   GoflockSweepToFixedPoint  grid_astar.sweep_to_fixed_point (wavefront slab sweeps)
+//   GoflockDescendPath        grid_astar.descend_path
+//   GoflockFirstHidden        grid_astar.line_of_sight, in order until one is hidden
+//   GoflockDilateCube3        depth_perception._dilate_cube3
+//   GoflockNearestVoxels      occupancy._nearest_voxels
 //
-// Inputs  free  bool[..., X, Y, Z]   seed, init  f32[..., X, Y, Z]   check_init  bool[...]
-// Attr    max_rounds  int32
-// Outputs dist  f32[..., X, Y, Z]    converged  bool[...]            rounds  int32[...]
-// Leading dims are a batch (vmap), each element solved on its own.
+// Leading dims of every input are a batch (vmap), each element handled on its own. XLA's CPU
+// code runs these sequential loops as scalar code (~2.3 ns per cell and sweep step); here only
+// the loops are compiled ahead, the arithmetic is the JAX code's.
+//
+// The sweeps: start from where(free, min(seed, init), inf), optionally test it with one
+// 26-neighbour Jacobi relaxation, then repeat {slab-sweep round, Jacobi test} until the test
+// changes nothing or max_rounds rounds have run. Every cell value is computed from the same
+// operands with the same float32 additions (1, sqrt 2, sqrt 3) and minima as the JAX code
+// (min(a, b) + c == min(a + c, b + c) exactly: rounding is monotone).
+//   Inputs  free  bool[..., X, Y, Z]   seed, init  f32[..., X, Y, Z]   check_init  bool[...]
+//   Attr    max_rounds  int32
+//   Outputs dist  f32[..., X, Y, Z]    converged  bool[...]            rounds  int32[...]
 
 #include <algorithm>
 #include <cmath>
@@ -32,6 +39,24 @@ constexpr float kSqrt3 = static_cast<float>(1.7320508075688772);
 struct Grid {
   int64_t nx, ny, nz;
 };
+
+// A buffer's trailing [X, Y, Z] grid, its cell count and its batch (the product of the
+// leading dims, which vmap adds).
+struct Batched {
+  Grid g;
+  int64_t n, batch;
+};
+
+template <typename Buf>
+bool batched_grid(const Buf& buf, Batched* out) {
+  const auto dims = buf.dimensions();
+  const size_t nd = dims.size();
+  if (nd < 3) return false;
+  out->g = Grid{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
+  out->n = out->g.nx * out->g.ny * out->g.nz;
+  out->batch = out->n > 0 ? static_cast<int64_t>(buf.element_count()) / out->n : 0;
+  return true;
+}
 
 #define GF_INLINE inline __attribute__((always_inline))
 
@@ -238,14 +263,13 @@ ffi::Error SweepToFixedPoint(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> 
                              int32_t max_rounds, ffi::ResultBuffer<ffi::F32> dist,
                              ffi::ResultBuffer<ffi::PRED> converged,
                              ffi::ResultBuffer<ffi::S32> rounds) {
-  const auto dims = free.dimensions();
-  const size_t nd = dims.size();
-  if (nd < 3) return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
-  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
-  const int64_t n = g.nx * g.ny * g.nz;
+  Batched shape;
+  if (!batched_grid(free, &shape))
+    return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
+  const Grid& g = shape.g;
+  const int64_t n = shape.n, batch = shape.batch;
   if (seed.element_count() != free.element_count() || init.element_count() != free.element_count())
     return ffi::Error::InvalidArgument("free, seed and init must have the same shape");
-  const int64_t batch = n > 0 ? static_cast<int64_t>(free.element_count()) / n : 0;
   if (static_cast<int64_t>(check_init.element_count()) != batch)
     return ffi::Error::InvalidArgument("check_init must have the batch shape");
   for (int64_t b = 0; b < batch; ++b)
@@ -329,12 +353,11 @@ void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_step
 
 ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
                        ffi::ResultBuffer<ffi::S32> path) {
-  const auto dims = dist.dimensions();
-  const size_t nd = dims.size();
-  if (nd < 3) return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
-  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
-  const int64_t n = g.nx * g.ny * g.nz;
-  const int64_t batch = n > 0 ? static_cast<int64_t>(dist.element_count()) / n : 0;
+  Batched shape;
+  if (!batched_grid(dist, &shape))
+    return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
+  const Grid& g = shape.g;
+  const int64_t n = shape.n, batch = shape.batch;
   const auto pdims = path->dimensions();
   if (static_cast<int64_t>(start.element_count()) != 3 * batch || pdims.size() < 2)
     return ffi::Error::InvalidArgument("start must be [..., 3] with dist's batch shape");
@@ -382,12 +405,11 @@ void dilate3(const uint8_t* in, const Grid& g, uint8_t* out, std::vector<uint8_t
 }
 
 ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> out) {
-  const auto dims = occ.dimensions();
-  const size_t nd = dims.size();
-  if (nd < 3) return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
-  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
-  const int64_t n = g.nx * g.ny * g.nz;
-  const int64_t batch = n > 0 ? static_cast<int64_t>(occ.element_count()) / n : 0;
+  Batched shape;
+  if (!batched_grid(occ, &shape))
+    return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
+  const Grid& g = shape.g;
+  const int64_t n = shape.n, batch = shape.batch;
   thread_local std::vector<uint8_t> tmp;
   const auto* in = reinterpret_cast<const uint8_t*>(occ.typed_data());
   auto* o = reinterpret_cast<uint8_t*>(out->typed_data());
@@ -423,12 +445,11 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
                        ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
                        ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test,
                        ffi::ResultBuffer<ffi::S32> first) {
-  const auto dims = free.dimensions();
-  const size_t nd = dims.size();
-  if (nd < 3) return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
-  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
-  const int64_t n = g.nx * g.ny * g.nz;
-  const int64_t batch = n > 0 ? static_cast<int64_t>(free.element_count()) / n : 0;
+  Batched shape;
+  if (!batched_grid(free, &shape))
+    return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
+  const Grid& g = shape.g;
+  const int64_t n = shape.n, batch = shape.batch;
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
@@ -459,12 +480,11 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
 ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
                          ffi::Buffer<ffi::F32> gy, ffi::Buffer<ffi::F32> gz,
                          ffi::ResultBuffer<ffi::S32> v_first, ffi::ResultBuffer<ffi::S32> v_any) {
-  const auto dims = occ.dimensions();
-  const size_t nd = dims.size();
-  if (nd < 3) return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
-  const Grid g{dims[nd - 3], dims[nd - 2], dims[nd - 1]};
-  const int64_t n = g.nx * g.ny * g.nz;
-  const int64_t batch = n > 0 ? static_cast<int64_t>(occ.element_count()) / n : 0;
+  Batched shape;
+  if (!batched_grid(occ, &shape))
+    return ffi::Error::InvalidArgument("occ must be [..., X, Y, Z]");
+  const Grid& g = shape.g;
+  const int64_t n = shape.n, batch = shape.batch;
   const auto qdims = gx.dimensions();
   const int64_t nq = qdims[qdims.size() - 1];
   thread_local std::vector<float> row;
