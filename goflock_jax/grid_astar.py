@@ -210,9 +210,8 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True):
     rounds run, 0 when ``init`` already was the solution).
     """
     if native.available():
-        # Same algorithm, same floats, compiled C++ (goflock_jax.native): bit-equal, faster.
-        # The outputs are piecewise constant in the inputs: no gradient flows through them.
-        free, seed, init = (lax.stop_gradient(x) for x in (free, seed, init))
+        # Same algorithm, same floats, compiled C++ (goflock_jax.native): bit-equal, faster;
+        # no gradient flows through it (its inputs are stop-gradient-ed).
         return native.sweep_to_fixed_point(free, seed, init, max_rounds, check_init)
     return _sweep_to_fixed_point_xla(free, seed, init, max_rounds, check_init)
 
@@ -406,7 +405,7 @@ def descend_path(dist, start, n_steps: int):
     if n_steps < 1:
         raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
     if native.available():  # the same steps in C++ (goflock_jax.native), stopping when stopped
-        return native.descend_path(lax.stop_gradient(dist), start, n_steps)
+        return native.descend_path(dist, start, n_steps)
     return _descend_path_xla(dist, start, n_steps)
 
 

@@ -110,6 +110,12 @@ def available() -> bool:
     return jax.default_backend() == "cpu" and _load()
 
 
+def _constant(*xs):
+    """float32 inputs of a kernel, gradient stopped: the kernels' outputs are indices, flags or
+    a distance field that the callers already treat as constant (an FFI call has no JVP)."""
+    return tuple(jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in xs)
+
+
 def _require():
     if not _load():
         raise RuntimeError("goflock_jax.native: the kernels are unavailable (see the warning)")
@@ -122,8 +128,7 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init):
     dims are a batch. Returns (dist f32[...,X,Y,Z], converged bool[...], rounds int32[...]).
     """
     free = jnp.asarray(free, bool)
-    seed = jnp.asarray(seed, jnp.float32)
-    init = jnp.asarray(init, jnp.float32)
+    seed, init = _constant(seed, init)
     if free.ndim < 3:
         raise ValueError(f"sweep_to_fixed_point: free must be [..., X, Y, Z], got {free.shape}")
     if seed.shape != free.shape or init.shape != free.shape:
@@ -154,7 +159,7 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init):
 def descend_path(dist, start, n_steps: int):
     """Native twin of ``grid_astar.descend_path`` (same contract and results): dist
     f32[...,X,Y,Z], start int32[...,3] -> path int32[...,n_steps+1,3]."""
-    dist = jnp.asarray(dist, jnp.float32)
+    (dist,) = _constant(dist)
     start = jnp.asarray(start, jnp.int32)
     if dist.ndim < 3 or start.shape != (*dist.shape[:-3], 3):
         raise ValueError(
@@ -192,7 +197,7 @@ def first_hidden(free, agent, targets, skip, t, n_test):
     len(t), skip[i])`` tested in order. free bool[X,Y,Z], agent f32[3], targets f32[n,3],
     skip f32[n], t f32[S] (the sample fractions, ``jnp.linspace(0, 1, S)``), n_test int32[]."""
     free = jnp.asarray(free, bool)
-    agent, targets, skip, t = (jnp.asarray(x, jnp.float32) for x in (agent, targets, skip, t))
+    agent, targets, skip, t = _constant(agent, targets, skip, t)
     if free.ndim != 3 or agent.shape != (3,) or targets.ndim != 2 or targets.shape[1] != 3:
         raise ValueError(
             f"first_hidden: free [X, Y, Z], agent [3], targets [n, 3], got {free.shape}, "
@@ -212,7 +217,7 @@ def nearest_voxels(occ, gx, gy, gz):
     gx f32[X,n], gy f32[Y,n], gz f32[Z,n] (squared distances of each slab to each of n query
     points) -> (v_first, v_any) int32[] flat indices (first on ties, 0 if nothing occupied)."""
     occ = jnp.asarray(occ, bool)
-    gx, gy, gz = (jnp.asarray(x, jnp.float32) for x in (gx, gy, gz))
+    gx, gy, gz = _constant(gx, gy, gz)
     n = gx.shape[-1]
     if occ.ndim != 3 or tuple(x.shape for x in (gx, gy, gz)) != tuple((s, n) for s in occ.shape):
         raise ValueError(

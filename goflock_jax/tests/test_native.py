@@ -254,3 +254,26 @@ def test_depth_rollout_same_with_and_without_kernels(monkeypatch):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     moved = np.linalg.norm(np.asarray(with_kernels.pos[-1] - world.starts), axis=-1)
     assert np.all(moved > 0.5)
+
+
+def test_gradients_flow_around_the_kernels(monkeypatch):
+    """The kernels' outputs are indices and flags: gradients of the points and distances built
+    from them (w2..w4, w1) are the pure-JAX path's."""
+    from goflock_jax import occupancy as oc
+
+    rng = np.random.default_rng(2)
+    occ = jnp.asarray(rng.uniform(size=(12, 10, 6)) < 0.05)
+    free = ~occ
+    origin = jnp.zeros(3, jnp.float32)
+
+    def loss(p):
+        near, seg = oc.nearest_and_segment(occ, origin, 0.5, p, p + jnp.array([2.0, 1.0, 0.3]))
+        dist = ga.wavefront(free, jnp.array([0, 0, 0]))
+        w1 = ga.select_w1(free, dist, p / 0.5, jnp.array([11.0, 9.0, 5.0]), 12, 40).w1_cell
+        return near.dist + seg.dist + jnp.sum(w1 * p)
+
+    p = jnp.array([2.1, 2.6, 1.2], jnp.float32)
+    with_kernels = jax.grad(loss)(p)
+    monkeypatch.setattr(native, "available", lambda: False)
+    assert np.array_equal(np.asarray(jax.grad(loss)(p)), np.asarray(with_kernels))
+    assert np.all(np.isfinite(np.asarray(with_kernels))) and np.any(np.asarray(with_kernels) != 0)
