@@ -421,13 +421,17 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     occupied, free, seed, init_d, warm = jax.vmap(lambda *x: _plan_inputs(params, cfg, world, *x))(
         *plan_in
     )
+
     # 6. The native kernel solves each drone on its own (its own rounds) in one batched call;
     # the pure-JAX sweeps go one drone after another (under vmap each would run as many rounds
     # as the slowest).
-    plan = jax.vmap if native.available() else lambda f: lambda *x: jax.lax.map(lambda y: f(*y), x)
-    dist, converged, rounds = plan(
-        lambda f, s, i, w: plan_distance(f, s, i, cfg.wavefront_rounds, w)
-    )(free, seed, init_d, warm)
+    def solve(fr, s, i, w):
+        return plan_distance(fr, s, i, cfg.wavefront_rounds, w)
+
+    if native.available():
+        dist, converged, rounds = jax.vmap(solve)(free, seed, init_d, warm)
+    else:
+        dist, converged, rounds = jax.lax.map(lambda x: solve(*x), (free, seed, init_d, warm))
     # 7. One drone after another: each drone's lax.conds cost only what that drone needs.
     percepts = jax.lax.map(lambda x: _percept(cfg, world, *x), (origin, pos, occupied, free, dist))
     planned = jnp.ones((m,), bool)

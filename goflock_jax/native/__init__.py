@@ -1,10 +1,11 @@
-"""Native CPU kernel of the wavefront planner (an XLA FFI custom call compiled on first use).
+"""Native CPU kernels of the planner's loops (XLA FFI custom calls compiled on first use).
 
-XLA's CPU code for the slab sweeps of :func:`goflock_jax.grid_astar.sweep_to_fixed_point` is
-not vectorised (~2.3 ns per cell and step, whatever the slab size), and in the depth pipeline
-the planner was over a third of the time. ``wavefront.cc`` (beside this file) runs the same
-algorithm, the same float32 operations on the same operands, as one C++ custom call: the
-results are bit for bit those of the pure-JAX path (tested), ~10x faster.
+XLA's CPU code runs the planner's sequential loops as scalar code (~2.3 ns per cell and sweep
+step, whatever the slab size). ``wavefront.cc`` (beside this file) runs them in C++, each the
+twin of a JAX function with the same float32 operations on the same operands, so the results
+are bit for bit those of the pure-JAX path (``tests/test_native.py``): the wavefront sweeps
+(:func:`sweep_to_fixed_point`, 2-6x the pure-JAX sweeps in ``bench/wavefront.py``), the path
+descent, line of sight, the nearest occupied voxels and the 3 x 3 x 3 dilation.
 
 The library is compiled with the system's C++ compiler the first time it is needed (a few
 seconds), into ``$GOFLOCK_NATIVE_CACHE`` (default ``~/.cache/goflock_jax``) under a name that
