@@ -73,6 +73,7 @@ struct Scratch {
   std::vector<float> wall, wall_t;  // [X, Y, Z] and its [Z, X*Y] transpose
   std::vector<float> slab;          // (A + 2) x (B + 2) padded copy of the previous slab
   std::vector<float> pad;           // (X + 2) x (Y + 2) x (Z + 2) padded copy of the field
+  Grid pad_grid{-1, -1, -1};        // the grid `pad` was laid out for (its border is +inf)
   std::vector<float> z1, y1, yz, col;
 };
 
@@ -195,8 +196,12 @@ GF_INLINE int32_t bellman_row(
 GF_INLINE bool bellman(float* __restrict d, const float* __restrict seed, const Grid& g,
                        Scratch& s) {
   const int64_t X = g.nx, Y = g.ny, Z = g.nz, PY = Y + 2, PZ = Z + 2;
-  if (s.pad.size() != static_cast<size_t>((X + 2) * PY * PZ))  // its border stays +inf
+  // The border stays +inf between calls of the same shape; another shape (even of the same
+  // size) moves the border, so the buffer is laid out again.
+  if (s.pad_grid.nx != X || s.pad_grid.ny != Y || s.pad_grid.nz != Z) {
     s.pad.assign((X + 2) * PY * PZ, kInf);
+    s.pad_grid = g;
+  }
   float* __restrict p = s.pad.data();
   const float* __restrict wall = s.wall.data();
   for (int64_t i = 0; i < X; ++i)

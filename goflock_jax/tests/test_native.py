@@ -76,15 +76,12 @@ def test_sweep_vmapped_traced_flag_equal_jax():
     assert _same(run(native.sweep_to_fixed_point), run(ga._sweep_to_fixed_point_xla))
 
 
-def test_planner_uses_the_kernel_and_matches_dijkstra():
-    """grid_astar.wavefront goes through the kernel and still equals a Dijkstra reference."""
+def _dijkstra(free, source):
+    """SciPy's Dijkstra on the 26-connected grid (step costs 1, sqrt 2, sqrt 3) from ``source``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    rng = np.random.default_rng(3)
-    shape = (14, 11, 6)
-    free = rng.uniform(size=shape) > 0.3
-    free[0, 0, 0] = True
+    shape = free.shape
     idx = np.arange(free.size).reshape(shape)
     rows, cols, w = [], [], []
     for o, c in zip(ga._OFFS26, ga._COST26, strict=True):
@@ -97,10 +94,39 @@ def test_planner_uses_the_kernel_and_matches_dijkstra():
         cols += list(idx[tuple(dst[ok].T)])
         w += [float(c)] * int(ok.sum())
     graph = coo_matrix((w, (rows, cols)), shape=(free.size, free.size)).tocsr()
-    ref = dijkstra(graph, indices=0).reshape(shape)
+    return dijkstra(graph, indices=int(np.ravel_multi_index(source, shape))).reshape(shape)
+
+
+def test_planner_uses_the_kernel_and_matches_dijkstra():
+    """grid_astar.wavefront goes through the kernel and still equals a Dijkstra reference."""
+    rng = np.random.default_rng(3)
+    free = rng.uniform(size=(14, 11, 6)) > 0.3
+    free[0, 0, 0] = True
+    ref = _dijkstra(free, (0, 0, 0))
     got = np.asarray(ga.wavefront(jnp.asarray(free), jnp.array([0, 0, 0]), max_rounds=64))
     np.testing.assert_allclose(got[free], ref[free], rtol=1e-5)
     assert np.all(np.isinf(got[~free]))
+
+
+def test_grids_of_equal_size_and_other_shapes_back_to_back():
+    """The kernel keeps scratch buffers between calls: grids of the same cell count but another
+    shape, solved one after another in one process, must each still equal Dijkstra."""
+    rng = np.random.default_rng(11)
+    for shape in [(40, 40, 16), (16, 40, 40), (40, 16, 40), (20, 80, 16), (80, 20, 16),
+                  (40, 40, 16), (8, 8, 8), (4, 8, 16), (16, 8, 4)]:  # fmt: skip
+        free = rng.uniform(size=shape) > 0.25
+        goal = tuple(int(rng.integers(0, s)) for s in shape)
+        free[goal] = True
+        ref = _dijkstra(free, goal)
+        seed = jnp.full(shape, INF).at[goal].set(0.0)
+        dist, converged, _ = native.sweep_to_fixed_point(
+            jnp.asarray(free), seed, jnp.full(shape, INF), 256, False
+        )
+        assert bool(converged), shape
+        got = np.asarray(dist)
+        reach = np.isfinite(ref)
+        np.testing.assert_allclose(got[reach], ref[reach], rtol=1e-5, err_msg=str(shape))
+        assert np.all(np.isinf(got[~reach])), shape
 
 
 @pytest.mark.parametrize("seed", range(3))
