@@ -3,12 +3,19 @@
 Everything here is a pure function of one agent, its neighbours and its `Percept`; `sim` vmaps
 it over agents. Notation follows the paper: p_{i-j} = x_i - x_j, hats are unit vectors.
 
-Choices the paper leaves open (documented in the README):
-- eq. 1's "min-max scaling" of |v_des| to [-φmax, φmax] is read as a norm clamp:
-  v_des ← v_des · min(1, φmax / |v_des|), which keeps the direction.
-- eq. 5 removes the neighbour components along p̂(w4-w3) "when the agent is within a certain
-  distance from the nearest obstacle"; we apply it while either obstacle term of eq. 4 is
-  active, i.e. while min(|p_{w4-w3}|, |p_{i-w2}|) < σs.
+Choices the paper leaves open (documented in the README; each a Config field, so the
+``readings`` sweep can measure what the paper's conclusions depend on):
+- eq. 1's "min-max scaling" of |v_des| to [-φmax, φmax] (``Config.eq1_scaling``): "norm"
+  (default) clamps the norm, v_des ← v_des · min(1, φmax / |v_des|), keeping the direction;
+  "axis" clips each component to [-φmax, φmax] (the direction may turn, |v| ≤ √3 φmax).
+- eq. 5 applies "when the agent is within a certain distance from the nearest obstacle"
+  (``Config.eq5_gate``): "obstacle" (default) while |p_{i-w2}| < σs, w2 being the nearest
+  obstacle point; "either" while min(|p_{w4-w3}|, |p_{i-w2}|) < σs, i.e. while either term of
+  eq. 4 pushes. See `eq5_gate_distance` for why σs.
+- which part eq. 5 removes (``Config.eq5_sides``): "both" (default, the equation as printed)
+  removes the whole component along n̂ = p̂(w4-w3); "obstacle-ward" (the text: "remove
+  v_ij's components that align with p̂(w3-w4)") removes it only where it points toward the
+  obstacle, v_ij·n̂ < 0, since n̂ points from the obstacle point w3 to the path point w4.
 - the |N| nearest neighbours are chosen by true distance each tick (ties by index).
 
 Smooth surrogates (tuning only). With ``temperature`` T > 0 the hard parts are replaced by
@@ -27,9 +34,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from goflock_jax.params import READING_CHOICES, Config
 from goflock_jax.types import Params, Percept, pytree_dataclass
 
 _TINY = 1e-12
+EQ5_GATES = READING_CHOICES["eq5_gate"]
+EQ5_SIDES = READING_CHOICES["eq5_sides"]
+EQ1_SCALINGS = READING_CHOICES["eq1_scaling"]
 
 
 def safe_norm(x: jax.Array) -> jax.Array:
@@ -113,44 +124,97 @@ def obstacle_term(
     return params.phi_o * v
 
 
-def project_out(v: jax.Array, direction: jax.Array) -> jax.Array:
-    """Eq. 5: v - (v·n̂) n̂ for each row of v (f32[..., 3]); n̂ = unit(direction)."""
+def project_out(
+    v: jax.Array, direction: jax.Array, sides: str = "both", temperature: float = 0.0
+) -> jax.Array:
+    """Eq. 5 for each row of v (f32[..., 3]), n̂ = unit(direction) pointing away from the
+    obstacle: "both" v - (v·n̂) n̂; "obstacle-ward" v - min(v·n̂, 0) n̂ (only a component toward
+    the obstacle is removed; min(·, 0) is smoothed as -T·softplus(-x/T) when T > 0)."""
     n = safe_unit(direction)
-    return v - jnp.sum(v * n, axis=-1, keepdims=True) * n
+    along = jnp.sum(v * n, axis=-1, keepdims=True)
+    if sides == "obstacle-ward":
+        along = -soft_relu(-along, temperature)
+    elif sides != "both":
+        raise ValueError(f"eq5_sides {sides!r}; allowed: {list(EQ5_SIDES)}")
+    return v - along * n
+
+
+def eq5_gate_distance(p_i: jax.Array, percept: Percept, gate: str = "obstacle") -> jax.Array:
+    """The distance that switches eq. 5 on below σs (m).
+
+    "obstacle": |p_{i-w2}|, the agent's distance to its nearest obstacle (the text's "within a
+    certain distance from the nearest obstacle"). The paper names no distance; σs is the one
+    it gives for obstacles ("pushes Agent i away from the obstacle if they come within a
+    safety distance σs", eq. 4), so eq. 5 acts exactly where eq. 4's w2 term pushes.
+    "either": min(|p_{w4-w3}|, |p_{i-w2}|), on while either term of eq. 4 is active; since w1
+    is a tangent point of the inflated obstacle, |p_{w4-w3}| < σs almost whenever g is hidden.
+    """
+    d2 = safe_norm(p_i - percept.w2)
+    if gate == "obstacle":
+        return d2
+    if gate == "either":
+        return jnp.minimum(safe_norm(percept.w4 - percept.w3), d2)
+    raise ValueError(f"eq5_gate {gate!r}; allowed: {list(EQ5_GATES)}")
+
+
+def apply_eq5(
+    params: Params, v_nbr: jax.Array, direction: jax.Array, distance: jax.Array,
+    sides: str = "both", temperature: float = 0.0,
+) -> jax.Array:  # fmt: skip
+    """ṽ_ij (f32[K,3]): eq. 5 along ``direction`` where ``distance`` < σs, else v_ij."""
+    projected = project_out(v_nbr, direction, sides, temperature)
+    if temperature == 0.0:
+        return jnp.where(distance < params.sigma_s, projected, v_nbr)
+    near = soft_step(params.sigma_s - distance, temperature)
+    return v_nbr + near * (projected - v_nbr)
 
 
 def clamp_speed(v: jax.Array, phi_max: jax.Array, temperature: float = 0.0) -> jax.Array:
-    """Scale v so that |v| ≤ φmax, keeping its direction (our reading of eq. 1's scaling)."""
+    """Scale v so that |v| ≤ φmax, keeping its direction (eq. 1's scaling, "norm")."""
     speed = safe_norm(v)
     if temperature == 0.0:
         return v * jnp.minimum(1.0, phi_max / jnp.maximum(speed, _TINY))
     return safe_unit(v) * soft_min(speed, phi_max, temperature)
 
 
+def scale_command(
+    v: jax.Array, phi_max: jax.Array, scaling: str = "norm", temperature: float = 0.0
+) -> jax.Array:
+    """Eq. 1's scaling of v_des (f32[3]) to φmax: "norm" (`clamp_speed`) or "axis" (each
+    component clipped to [-φmax, φmax]; smoothed with softplus ramps when T > 0)."""
+    if scaling == "norm":
+        return clamp_speed(v, phi_max, temperature)
+    if scaling != "axis":
+        raise ValueError(f"eq1_scaling {scaling!r}; allowed: {list(EQ1_SCALINGS)}")
+    if temperature == 0.0:
+        return jnp.clip(v, -phi_max, phi_max)
+    return v - soft_relu(v - phi_max, temperature) + soft_relu(-v - phi_max, temperature)
+
+
 def goflock_velocity(
     params: Params, p_i: jax.Array, neighbours: jax.Array, percept: Percept, goal: jax.Array,
-    weights: jax.Array | None = None, temperature: float = 0.0,
+    weights: jax.Array | None = None, temperature: float = 0.0, cfg: Config | None = None,
 ) -> jax.Array:  # fmt: skip
-    """Eq. 1: v_des = v_goal + Σ_j ṽ_ij + v_obs, clamped to φmax.
+    """Eq. 1: v_des = v_goal + Σ_j ṽ_ij + v_obs, scaled to φmax.
 
     p_i: f32[3] agent position; neighbours: f32[K,3] positions of its |N| nearest neighbours
-    (or of every agent, with soft selection ``weights`` f32[K]); goal: f32[3]. Returns f32[3]
-    (m/s).
+    (or of every agent, with soft selection ``weights`` f32[K]); goal: f32[3]. cfg: the
+    readings of eqs. 1 and 5 (``eq5_gate``, ``eq5_sides``, ``eq1_scaling``; None: Config's
+    defaults). Returns f32[3] (m/s).
     """
+    cfg = Config() if cfg is None else cfg
     target = jnp.where(percept.goal_visible, goal, percept.w1)
     v_goal = goal_term(params, p_i, target, temperature)
     v_nbr = neighbour_term(params, p_i, neighbours, temperature)
     if weights is not None:
         v_nbr = weights[:, None] * v_nbr
-    clearance = jnp.minimum(safe_norm(percept.w4 - percept.w3), safe_norm(p_i - percept.w2))
-    projected = project_out(v_nbr, percept.w4 - percept.w3)
-    if temperature == 0.0:
-        v_nbr = jnp.where(clearance < params.sigma_s, projected, v_nbr)
-    else:
-        near = soft_step(params.sigma_s - clearance, temperature)
-        v_nbr = v_nbr + near * (projected - v_nbr)
+    v_nbr = apply_eq5(
+        params, v_nbr, percept.w4 - percept.w3, eq5_gate_distance(p_i, percept, cfg.eq5_gate),
+        cfg.eq5_sides, temperature,
+    )  # fmt: skip
     v_obs = obstacle_term(params, p_i, percept, temperature=temperature)
-    return clamp_speed(v_goal + jnp.sum(v_nbr, axis=0) + v_obs, params.phi_max, temperature)
+    v = v_goal + jnp.sum(v_nbr, axis=0) + v_obs
+    return scale_command(v, params.phi_max, cfg.eq1_scaling, temperature)
 
 
 def soft_neighbour_weights(pos: jax.Array, i: jax.Array, k: int, temperature: float):
@@ -193,20 +257,28 @@ class AgentView:
         return jax.tree_util.tree_map(lambda x: x[self.i], self.percepts)
 
 
+def view_config(view: AgentView) -> Config:
+    """A view's Config (Config's defaults for hand-built views without one)."""
+    return Config() if view.cfg is None else view.cfg
+
+
 def view_temperature(view: AgentView) -> float:
     """The smooth-surrogate temperature of a view's Config (0: the exact form)."""
-    return 0.0 if view.cfg is None else view.cfg.smooth_temperature
+    return view_config(view).smooth_temperature
 
 
 def goflock_law(params: Params, view: AgentView) -> jax.Array:
     """GO-Flock (eqs. 1-5 with w1..w4)."""
-    temperature = view_temperature(view)
+    cfg, temperature = view_config(view), view_temperature(view)
     p_i = view.pos[view.i]
     if temperature == 0.0:
-        return goflock_velocity(params, p_i, view.pos[view.neighbours], view.own, view.goal)
+        nbrs = view.pos[view.neighbours]
+        return goflock_velocity(params, p_i, nbrs, view.own, view.goal, cfg=cfg)
     k = view.neighbours.shape[0]
     weights = soft_neighbour_weights(view.pos, view.i, k, temperature)
-    return goflock_velocity(params, p_i, view.pos, view.own, view.goal, weights, temperature)
+    return goflock_velocity(
+        params, p_i, view.pos, view.own, view.goal, weights, temperature, cfg=cfg
+    )
 
 
 # Velocity laws by controller name: law(params, AgentView) -> f32[3]. Other modules register

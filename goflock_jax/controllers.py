@@ -54,7 +54,12 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
     GO-Flock's perception (w1 from the planner) with obstacle avoidance reduced:
     (1) eqs. 4 and 5 off; (2) eq. 4 keeps only its w2 term and eq. 5 projects out p̂(i-w2)
     (applied while |p_{i-w2}| < σs, the only distance this mode has); (3) eq. 4's w2 term off,
-    eq. 5 exactly as GO-Flock's (p̂(w4-w3), gated by min(|p_{w4-w3}|, |p_{i-w2}|) < σs).
+    eq. 5 exactly as GO-Flock's (p̂(w4-w3), gated by ``Config.eq5_gate``). With the default
+    gate ("obstacle", |p_{i-w2}| < σs) modes 2 and 3 switch eq. 5 on at the same distance.
+
+Every law that uses eq. 5 reads ``Config.eq5_sides`` (both / obstacle-ward, see apf.py) for
+its projection direction, and every eqs. 1-5 law scales its command to φmax as
+``Config.eq1_scaling`` says; Olfati-Saber's command is not eq. 1 and keeps the norm clamp.
 
 ``olfati-saber``
     Olfati-Saber (2006), Algorithm 3: u_i = u^α + u^β + u^γ (an acceleration), see
@@ -73,13 +78,13 @@ import jax.numpy as jnp
 from goflock_jax import apf
 from goflock_jax.apf import (
     AgentView,
+    apply_eq5,
     clamp_speed,
     goal_term,
     neighbour_term,
     obstacle_term,
-    project_out,
-    safe_norm,
     safe_unit,
+    scale_command,
 )
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept
@@ -91,22 +96,22 @@ from goflock_jax.types import Params, Percept
 
 def apf_sum(
     params: Params, p_i, neighbours, percept: Percept, target, *, use_w2: bool, use_w34: bool,
-    projection: str | None,
+    projection: str | None, cfg: Config | None = None,
 ) -> jax.Array:  # fmt: skip
-    """Eq. 1's sum before the clamp, with switchable terms (all switches are static).
+    """Eq. 1's sum before the scaling, with switchable terms (all switches are static).
 
     target: the attraction point of eq. 3 (w1 or g). projection: None (no eq. 5), "w34"
-    (GO-Flock's p̂(w4-w3), gated by min(|p_{w4-w3}|, |p_{i-w2}|) < σs) or "w2" (p̂(i-w2),
-    gated by |p_{i-w2}| < σs).
+    (GO-Flock's p̂(w4-w3), gated by ``cfg.eq5_gate``) or "w2" (p̂(i-w2), gated by |p_{i-w2}|
+    < σs, the only distance it has). ``cfg.eq5_sides`` applies to both (None: defaults).
     """
+    cfg = Config() if cfg is None else cfg
     v_nbr = neighbour_term(params, p_i, neighbours)
-    d34 = safe_norm(percept.w4 - percept.w3)
-    d2 = safe_norm(p_i - percept.w2)
     if projection == "w34":
-        near = jnp.minimum(d34, d2) < params.sigma_s
-        v_nbr = jnp.where(near, project_out(v_nbr, percept.w4 - percept.w3), v_nbr)
+        gate = apf.eq5_gate_distance(p_i, percept, cfg.eq5_gate)
+        v_nbr = apply_eq5(params, v_nbr, percept.w4 - percept.w3, gate, cfg.eq5_sides)
     elif projection == "w2":
-        v_nbr = jnp.where(d2 < params.sigma_s, project_out(v_nbr, p_i - percept.w2), v_nbr)
+        gate = apf.eq5_gate_distance(p_i, percept, "obstacle")
+        v_nbr = apply_eq5(params, v_nbr, p_i - percept.w2, gate, cfg.eq5_sides)
     elif projection is not None:
         raise ValueError(f"projection {projection!r}; allowed: None, 'w34', 'w2'")
     v = goal_term(params, p_i, target) + jnp.sum(v_nbr, axis=0)
@@ -120,8 +125,12 @@ def _percept_target(view: AgentView) -> jax.Array:
     return jnp.where(own.goal_visible, view.goal, own.w1)
 
 
-def _cfg(view: AgentView) -> Config:
-    return view.cfg if view.cfg is not None else Config()
+_cfg = apf.view_config
+
+
+def _scaled(params: Params, view: AgentView, v: jax.Array) -> jax.Array:
+    """Eq. 1's scaling to φmax as the view's Config reads it (``eq1_scaling``)."""
+    return scale_command(v, params.phi_max, _cfg(view).eq1_scaling)
 
 
 def _own(view: AgentView):
@@ -134,13 +143,14 @@ def baseline_sum(params: Params, view: AgentView) -> jax.Array:
     p_i, nbrs, own = _own(view)
     projection = "w2" if _cfg(view).baseline_eq5 else None
     return apf_sum(
-        params, p_i, nbrs, own, view.goal, use_w2=True, use_w34=False, projection=projection
-    )
+        params, p_i, nbrs, own, view.goal, use_w2=True, use_w34=False, projection=projection,
+        cfg=_cfg(view),
+    )  # fmt: skip
 
 
 def baseline_law(params: Params, view: AgentView) -> jax.Array:
     """Baseline: eqs. 1-5 with w1 = g, w3/w4 removed (no eq. 5), no perception module."""
-    return clamp_speed(baseline_sum(params, view), params.phi_max)
+    return _scaled(params, view, baseline_sum(params, view))
 
 
 def ablation1_law(params: Params, view: AgentView) -> jax.Array:
@@ -148,9 +158,9 @@ def ablation1_law(params: Params, view: AgentView) -> jax.Array:
     p_i, nbrs, own = _own(view)
     v = apf_sum(
         params, p_i, nbrs, own, _percept_target(view), use_w2=False, use_w34=False,
-        projection=None,
+        projection=None, cfg=_cfg(view),
     )  # fmt: skip
-    return clamp_speed(v, params.phi_max)
+    return _scaled(params, view, v)
 
 
 def ablation2_law(params: Params, view: AgentView) -> jax.Array:
@@ -158,9 +168,9 @@ def ablation2_law(params: Params, view: AgentView) -> jax.Array:
     p_i, nbrs, own = _own(view)
     v = apf_sum(
         params, p_i, nbrs, own, _percept_target(view), use_w2=True, use_w34=False,
-        projection="w2",
+        projection="w2", cfg=_cfg(view),
     )  # fmt: skip
-    return clamp_speed(v, params.phi_max)
+    return _scaled(params, view, v)
 
 
 def ablation3_law(params: Params, view: AgentView) -> jax.Array:
@@ -168,9 +178,9 @@ def ablation3_law(params: Params, view: AgentView) -> jax.Array:
     p_i, nbrs, own = _own(view)
     v = apf_sum(
         params, p_i, nbrs, own, _percept_target(view), use_w2=False, use_w34=True,
-        projection="w34",
+        projection="w34", cfg=_cfg(view),
     )  # fmt: skip
-    return clamp_speed(v, params.phi_max)
+    return _scaled(params, view, v)
 
 
 # --------------------------------------------------------------------------------------------
@@ -223,7 +233,7 @@ def mcguire_law(params: Params, view: AgentView) -> jax.Array:
     """Baseline + C_siphon (our reconstruction of McGuire et al.; see the module docstring)."""
     cfg = _cfg(view)
     c = siphon_velocity(view, cfg.siphon_gain, cfg.siphon_stuck_speed)
-    return clamp_speed(baseline_sum(params, view) + c, params.phi_max)
+    return _scaled(params, view, baseline_sum(params, view) + c)
 
 
 # --------------------------------------------------------------------------------------------

@@ -78,6 +78,16 @@ class Config:
     baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
                         direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
                         eq. 5 dropped with w3/w4, and every baseline flight collides)
+    readings of choices the paper leaves open (see apf.py and world.py):
+    eq5_gate            eq. 5 is on while |p_{i-w2}| < σs (obstacle, the text) | while
+                        min(|p_{w4-w3}|, |p_{i-w2}|) < σs (either)
+    eq5_sides           eq. 5 removes the whole component along p̂(w4-w3) (both, the
+                        equation) | only the part pointing toward the obstacle (obstacle-ward)
+    eq1_scaling         eq. 1's scaling to φmax: norm clamp (norm) | per-axis clip (axis)
+    start_formation     generated scenarios' start: planar 3x3-style lattice (planar) | a 3D
+                        body-centred-cubic cluster (cluster3d), see world.start_cluster
+    pillars_layout      Experiment 2's field: random (Poisson-disk, world.pillars) | lattice
+                        (the earlier jittered hexagonal lattice)
     """
 
     n_neighbours: int = 3
@@ -118,6 +128,12 @@ class Config:
     siphon_gain: float = 1.0
     siphon_stuck_speed: float = 0.5
     baseline_eq5: bool = True
+    # readings of choices the paper leaves open
+    eq5_gate: str = "obstacle"
+    eq5_sides: str = "both"
+    eq1_scaling: str = "norm"
+    start_formation: str = "planar"
+    pillars_layout: str = "random"
 
     @property
     def dt(self) -> float:
@@ -212,6 +228,14 @@ _CONFIG_CHOICES = {
     "scenario_loop": SCENARIO_LOOPS,
 }  # fmt: skip
 
+READING_CHOICES = {
+    "eq5_gate": ("obstacle", "either"),
+    "eq5_sides": ("both", "obstacle-ward"),
+    "eq1_scaling": ("norm", "axis"),
+    "start_formation": ("planar", "cluster3d"),
+    "pillars_layout": ("random", "lattice"),
+}
+
 
 def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
     """Raise ``ValueError`` naming the first invalid Config field."""
@@ -235,6 +259,9 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
             raise ValueError(f"Config.{name} = {value!r} must be a finite number in [0, inf)")
     if not isinstance(cfg.baseline_eq5, bool):
         raise ValueError(f"Config.baseline_eq5 = {cfg.baseline_eq5!r} must be true or false")
+    for name, choices in READING_CHOICES.items():
+        if getattr(cfg, name) not in choices:
+            raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
     for name in ["wavefront_rounds", "path_steps", "segment_samples"]:
         value = getattr(cfg, name)
         if not (isinstance(value, int) and value >= 1):

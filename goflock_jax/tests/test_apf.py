@@ -164,3 +164,117 @@ def test_soft_primitives_limits():
     # Smooth versions have finite, non-zero gradients where the hard ones are flat.
     g = jax.grad(lambda b: apf.soft_step(b - 1.0, 0.5))(jnp.float32(0.0))
     assert np.isfinite(float(g)) and float(g) > 0
+
+
+# --- Readings of eqs. 1 and 5 (Config.eq5_gate, eq5_sides, eq1_scaling) ----------------------
+
+NO_CLAMP = make_params(phi_max=100.0)
+
+
+def _cfg(**kw):
+    import dataclasses
+
+    from goflock_jax.params import Config
+
+    return dataclasses.replace(Config(), **kw)
+
+
+def test_eq5_gate_hand_values():
+    """w2 2 m away (beyond σs = 1.5), w3 1 m from w4: only the "either" gate switches eq. 5 on.
+
+    Neighbour 1 m to -y: v_ij = 6·(3-1)·ŷ = 12ŷ. Goal: w1 5 m along +x → 6x̂. Eq. 4: w3/w4
+    term 12·(0.5/1.5)·p̂(w4-w3) = -4ŷ, w2 term 0. "obstacle": ṽ = v → (6, 8, 0); "either":
+    n̂ = -ŷ, ṽ = 12ŷ - (-12)(-ŷ) = 0 → (6, -4, 0).
+    """
+    pc = percept(w1=(5.0, 0, 0), w2=(0, 2.0, 0), w3=(1.0, 1.0, 0), w4=(1.0, 0, 0))
+    nbr = jnp.array([[0.0, -1.0, 0]])
+    zero = jnp.zeros(3)
+    text = apf.goflock_velocity(NO_CLAMP, zero, nbr, pc, FAR, cfg=_cfg(eq5_gate="obstacle"))
+    either = apf.goflock_velocity(NO_CLAMP, zero, nbr, pc, FAR, cfg=_cfg(eq5_gate="either"))
+    np.testing.assert_allclose(text, [6, 8, 0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(either, [6, -4, 0], rtol=1e-5, atol=1e-5)
+    # The default is the text's gate.
+    np.testing.assert_array_equal(apf.goflock_velocity(NO_CLAMP, zero, nbr, pc, FAR), text)
+    np.testing.assert_allclose(apf.eq5_gate_distance(zero, pc, "obstacle"), 2.0)
+    np.testing.assert_allclose(apf.eq5_gate_distance(zero, pc, "either"), 1.0)
+
+
+def test_eq5_sides_hand_values():
+    """n̂ = p̂(w4-w3) = -ŷ points away from an obstacle at +y. A push toward it (v·n̂ < 0) is
+    removed by both readings; a pull away from it (v·n̂ > 0) only by "both"."""
+    away = jnp.array([0.0, -1.0, 0.0])
+    toward_obstacle = jnp.array([[6.0, 6.0, 0.0]])  # v·n̂ = -6
+    away_from_it = jnp.array([[6.0, -6.0, 0.0]])  # v·n̂ = +6
+    for v in (toward_obstacle, away_from_it):
+        np.testing.assert_allclose(apf.project_out(v, away, "both"), [[6, 0, 0]], atol=1e-6)
+    np.testing.assert_allclose(
+        apf.project_out(toward_obstacle, away, "obstacle-ward"), [[6, 0, 0]], atol=1e-6
+    )
+    np.testing.assert_array_equal(
+        apf.project_out(away_from_it, away, "obstacle-ward"), away_from_it
+    )
+    # Composite: wall at +y 1 m away (w2, gate on), w3 1 m from w4. Neighbour A 1 m to -y
+    # pushes 12ŷ (toward the wall), neighbour B 5 m to -y pulls 6·(3-5)·ŷ = -12ŷ (away).
+    # Eq. 4: w2 term -4ŷ, w3/w4 term -4ŷ; goal 6x̂. "both": ṽ_A = ṽ_B = 0 → (6, -8, 0);
+    # "obstacle-ward": ṽ_A = 0, ṽ_B = -12ŷ → (6, -20, 0).
+    pc = percept(w1=(5.0, 0, 0), w2=(0, 1.0, 0), w3=(1.0, 1.0, 0), w4=(1.0, 0, 0))
+    nbrs = jnp.array([[0.0, -1.0, 0], [0.0, -5.0, 0]])
+    zero = jnp.zeros(3)
+    both = apf.goflock_velocity(NO_CLAMP, zero, nbrs, pc, FAR, cfg=_cfg(eq5_sides="both"))
+    ward = apf.goflock_velocity(NO_CLAMP, zero, nbrs, pc, FAR, cfg=_cfg(eq5_sides="obstacle-ward"))
+    np.testing.assert_allclose(both, [6, -8, 0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ward, [6, -20, 0], rtol=1e-5, atol=1e-5)
+
+
+def test_eq1_scaling_hand_values():
+    v = jnp.array([3.0, -4.0, 0.5])
+    np.testing.assert_allclose(apf.scale_command(v, 2.0, "axis"), [2.0, -2.0, 0.5])
+    np.testing.assert_allclose(
+        apf.scale_command(v, 2.0, "norm"), np.array([3.0, -4.0, 0.5]) * 2 / np.sqrt(25.25),
+        rtol=1e-6,
+    )  # fmt: skip
+    # The composite law applies it: (6, 8, 0) of the gate test above, clipped per axis at 2.
+    pc = percept(w1=(5.0, 0, 0), w2=(0, 2.0, 0), w3=(1.0, 1.0, 0), w4=(1.0, 0, 0))
+    out = apf.goflock_velocity(
+        P, jnp.zeros(3), jnp.array([[0.0, -1.0, 0]]), pc, FAR, cfg=_cfg(eq1_scaling="axis")
+    )
+    np.testing.assert_allclose(out, [2, 2, 0], rtol=1e-5, atol=1e-5)
+
+
+def test_readings_bad_names_raise():
+    with pytest.raises(ValueError, match="eq5_gate"):
+        apf.eq5_gate_distance(jnp.zeros(3), percept(), "nearest")
+    with pytest.raises(ValueError, match="eq5_sides"):
+        apf.project_out(jnp.ones((1, 3)), jnp.ones(3), "left")
+    with pytest.raises(ValueError, match="eq1_scaling"):
+        apf.scale_command(jnp.ones(3), 2.0, "minmax")
+    from goflock_jax.params import Config, validate_config
+
+    for field in ("eq5_gate", "eq5_sides", "eq1_scaling", "start_formation", "pillars_layout"):
+        with pytest.raises(ValueError, match=f"Config.{field}"):
+            validate_config(_cfg(**{field: "bogus"}))
+    validate_config(Config())
+
+
+@pytest.mark.parametrize(
+    "reading",
+    [dict(eq5_gate="either"), dict(eq5_sides="obstacle-ward"), dict(eq1_scaling="axis")],
+)
+def test_smooth_surrogates_tend_to_each_reading(reading):
+    """The T > 0 forms of every reading converge to its exact form."""
+    rng = np.random.default_rng(3)
+    pos = jnp.asarray(rng.normal(size=(6, 3)) * 2.5, jnp.float32)
+    pc = percept(w1=(6.0, 1.0, 0), w2=(0.3, 1.1, 0.2), w3=(2.0, 0.8, 0), w4=(2.0, 0.0, 0))
+    goal = jnp.array([9.0, 0, 0])
+    cfg = _cfg(**reading)
+    exact = apf.goflock_velocity(
+        P, pos[0], pos[apf.nearest_neighbours(pos, 0, 3)], pc, goal, cfg=cfg
+    )
+    errors = []
+    for t in (0.3, 0.003, 0.0003):
+        w = apf.soft_neighbour_weights(pos, 0, 3, t)
+        errors.append(
+            float(jnp.linalg.norm(apf.goflock_velocity(P, pos[0], pos, pc, goal, w, t, cfg=cfg)
+                                  - exact))
+        )  # fmt: skip
+    assert errors[-1] < 1e-3 * (1 + float(jnp.linalg.norm(exact))), errors

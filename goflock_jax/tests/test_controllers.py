@@ -307,3 +307,46 @@ def test_every_law_bounded_finite_and_jittable(name):
     v = np.asarray(f(pos))
     assert v.shape == (4, 3) and np.all(np.isfinite(v))
     assert np.all(np.linalg.norm(v, axis=1) <= 2.0 * (1 + 1e-5))
+
+
+# --- Readings of eq. 5 in every controller that uses it ------------------------------------
+
+
+def test_eq5_readings_in_baseline_and_ablations():
+    """Wall at +y: w2 1 m away. Neighbour 5 m to -y pulls away from the wall: 6·(3-5)·ŷ =
+    -12ŷ (v·n̂ > 0 with n̂ = p̂(i-w2) = -ŷ). Goal 6x̂, w2 term 12·(0.5/1.5)·(-ŷ) = -4ŷ.
+    Baseline "both": the pull is removed → (6, -4, 0); "obstacle-ward": kept → (6, -16, 0)."""
+    pos = [[0.0, 0, 0], [0, -5.0, 0]]
+    pc = one_percept(w2=(0.0, 1.0, 0))
+    for sides, want in (("both", [6, -4, 0]), ("obstacle-ward", [6, -16, 0])):
+        cfg = dataclasses.replace(Config(), eq5_sides=sides)
+        for name in ("baseline", "mcguire"):
+            # goal visible for every agent: no siphon, so mcguire = baseline
+            view = view_of(pos, [one_percept(w2=(0.0, 1.0, 0), goal_visible=True)] * 2, cfg=cfg)
+            np.testing.assert_allclose(law(name)(P, view), want, rtol=1e-5, atol=1e-5)
+        # ablation-2: same w2 projection, attraction to w1 (5 m along +x → 6x̂)
+        view = view_of(pos, [pc] * 2, cfg=cfg)
+        np.testing.assert_allclose(law("ablation-2")(P, view), want, rtol=1e-5, atol=1e-5)
+
+
+def test_eq5_gate_in_ablation3():
+    """w2 2 m away (beyond σs), w3 1 m from w4 along +y: mode 3's eq. 5 is on only with the
+    "either" gate. Neighbour 1 m to -y pushes 12ŷ; w1 5 m along +x → 6x̂; mode 3's eq. 4 has
+    only the w3/w4 term, 12·(0.5/1.5)·(-ŷ) = -4ŷ. obstacle: (6, 8, 0); either: (6, -4, 0)."""
+    pos = [[0.0, 0, 0], [0, -1.0, 0]]
+    pc = one_percept(w2=(0.0, 2.0, 0), w3=(1.0, 1.0, 0), w4=(1.0, 0, 0))
+    for gate, want in (("obstacle", [6, 8, 0]), ("either", [6, -4, 0])):
+        view = view_of(pos, [pc] * 2, cfg=dataclasses.replace(Config(), eq5_gate=gate))
+        np.testing.assert_allclose(law("ablation-3")(P, view), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(law("goflock")(P, view), want, rtol=1e-5, atol=1e-5)
+
+
+def test_eq1_axis_scaling_in_controllers():
+    """Baseline by hand (-6, 18, 0) far from obstacles (see above), clipped per axis at φmax
+    = 2: (-2, 2, 0); the norm clamp gives (-6, 18, 0)·2/√360."""
+    pos = [[0.0, 0, 0], [0, -1.0, 0], [0, 4.0, 0], [-5.0, 0, 0]]
+    p2 = make_params(phi_max=2.0)
+    for scaling, want in (("axis", [-2, 2, 0]), ("norm", np.array([-6, 18, 0]) / 360**0.5 * 2)):
+        cfg = dataclasses.replace(Config(), eq1_scaling=scaling)
+        view = view_of(pos, [one_percept()] * 4, cfg=cfg)
+        np.testing.assert_allclose(law("baseline")(p2, view), want, rtol=1e-5, atol=1e-6)
