@@ -109,8 +109,11 @@ class ScenarioSource:
             return self.file_worlds[i], Path(study.world_files[i]).name
         s = world_seed(study.seed, run)
         kwargs = {} if study.n_agents is None else {"n_agents": study.n_agents}
+        kwargs["formation"] = study.cfg.start_formation
         if study.scenario == "forest":  # the paper's two layouts, alternating by run
             kwargs["layout"] = run % 2
+        if study.scenario == "pillars":
+            kwargs["layout"] = study.cfg.pillars_layout
         world = world_lib.SCENARIOS[study.scenario](s, **kwargs)
         return world, f"{study.scenario}:{s}"
 

@@ -845,6 +845,9 @@ def _rng(seed, salt: int) -> np.random.Generator:
     return np.random.default_rng([salt, *_seed_words(seed)])
 
 
+START_FORMATIONS = ("planar", "cluster3d")
+
+
 def _cluster(rng, n: int, center, z: float, spacing: float) -> np.ndarray:
     """``n`` starts on a jittered lattice centred at ``center`` (x, y): ceil(sqrt(n)) columns
     across y, rows along x."""
@@ -859,6 +862,53 @@ def _cluster(rng, n: int, center, z: float, spacing: float) -> np.ndarray:
     jit = rng.uniform(-CLUSTER_JITTER, CLUSTER_JITTER, (n, 2))
     zz = z + rng.uniform(-CLUSTER_Z_JITTER, CLUSTER_Z_JITTER, n)
     return np.stack([x + jit[:, 0], y + jit[:, 1], zz], -1)
+
+
+def bcc_offsets(n: int, spacing: float) -> np.ndarray:
+    """The ``n`` points of a body-centred cubic lattice (nearest-neighbour distance
+    ``spacing``) nearest its body centre at the origin, within one cell height (|z| ≤ a/2,
+    cube edge a = 2 spacing / √3): f32[n, 3] offsets. For n = 9: the centre and the 8
+    corners of a cube of edge a (3.18 m at spacing 2.75), every drone ``spacing`` from the
+    centre; vertical extent ±a/2."""
+    a = 2.0 * spacing / math.sqrt(3.0)
+    k = int(math.ceil(math.sqrt(n))) + 1
+    grid = np.arange(-k, k + 1, dtype=np.float64)
+    gx, gy = np.meshgrid(grid, grid, indexing="ij")
+    centres = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], -1) * a
+    corners = [
+        np.stack([gx.ravel() + 0.5, gy.ravel() + 0.5, np.full(gx.size, z)], -1) * a
+        for z in (-0.5, 0.5)
+    ]
+    pts = np.concatenate([centres, *corners])
+    d = np.round(np.linalg.norm(pts, axis=1), 9)
+    order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0], d))  # by distance, ties by position
+    return pts[order[:n]]
+
+
+def start_cluster(rng, n: int, center, z: float, spacing: float, formation: str = "planar"):
+    """Starts f64[n, 3] of a generated scenario around (center, z).
+
+    "planar": the jittered horizontal lattice of `_cluster` (3 x 3 for 9 drones, the
+    default). "cluster3d": `bcc_offsets` (a 3D cluster, the same nearest-neighbour spacing),
+    each start jittered as the planar one (±0.25 m horizontally, ±0.2 m vertically).
+    """
+    if formation == "planar":
+        return _cluster(rng, n, center, z, spacing)
+    if formation != "cluster3d":
+        raise ValueError(f"formation {formation!r}; allowed: {list(START_FORMATIONS)}")
+    if not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"n_agents must be an integer >= 1, got {n!r}")
+    off = bcc_offsets(int(n), spacing)
+    jit = rng.uniform(-CLUSTER_JITTER, CLUSTER_JITTER, (n, 2))
+    zz = rng.uniform(-CLUSTER_Z_JITTER, CLUSTER_Z_JITTER, n)
+    return np.stack([center[0] + off[:, 0] + jit[:, 0], center[1] + off[:, 1] + jit[:, 1],
+                     z + off[:, 2] + zz], -1)  # fmt: skip
+
+
+def cluster_half_height(formation: str, spacing: float = CLUSTER_SPACING) -> float:
+    """Largest |z - z_centre| of a formation's starts (m), jitter included."""
+    half = spacing / math.sqrt(3.0) if formation == "cluster3d" else 0.0
+    return half + CLUSTER_Z_JITTER
 
 
 def _tall_box(x, y, sx, sy, yaw) -> dict:
@@ -879,7 +929,7 @@ FOREST_BOUNDS = [[0.0, -16.0, 0.0], [56.0, 16.0, 14.0]]
 NOMINAL_ALTITUDE = 3.0  # flight altitude of the infinitely-tall-obstacle scenarios (m)
 
 
-def _single_obstacle_world(rng, n_agents, spacing, obstacle_fn):
+def _single_obstacle_world(rng, n_agents, spacing, obstacle_fn, formation="planar"):
     """Start cluster ~10 m before an obstacle at x ~ 20, goal ~10 m after it; the straight line
     from the start centroid to the goal crosses the obstacle near its middle."""
     x_obs = 20.0 + rng.uniform(-1.0, 1.0)
@@ -889,7 +939,7 @@ def _single_obstacle_world(rng, n_agents, spacing, obstacle_fn):
     y_line = ys + (yg - ys) * (x_obs - xs) / (xg - xs)
     obstacle = obstacle_fn(rng, x_obs, y_line)
     z = NOMINAL_ALTITUDE
-    starts = _cluster(rng, n_agents, (xs, ys), z, spacing)
+    starts = start_cluster(rng, n_agents, (xs, ys), z, spacing, formation)
     goal = [xg, yg, z]
     return obstacle, starts, goal
 
@@ -897,16 +947,19 @@ def _single_obstacle_world(rng, n_agents, spacing, obstacle_fn):
 WALL_CAPACITY = (1, 1, 1)
 
 
-def wall(seed, n_agents: int = 9, spacing: float = CLUSTER_SPACING) -> World:
+def wall(
+    seed, n_agents: int = 9, spacing: float = CLUSTER_SPACING, formation: str = "planar"
+) -> World:
     """Experiment 1: one infinitely tall 5 m x 0.5 m wall (5 m across the flight direction,
     yaw in ±0.2 rad, centre within ±1 m of the start→goal line) at x ≈ 20 ± 1, start cluster
-    ≈ 10 m before it, goal ≈ 10 m after it, lateral offsets in ±2.5 m. Altitude 3 m."""
+    ≈ 10 m before it, goal ≈ 10 m after it, lateral offsets in ±2.5 m. Altitude 3 m.
+    ``formation``: the start cluster's shape (`start_cluster`)."""
     rng = _rng(seed, 101)
 
     def obstacle(rng, x, y_line):
         return _tall_box(x, y_line + rng.uniform(-1.0, 1.0), 0.5, 5.0, rng.uniform(-0.2, 0.2))
 
-    box, starts, goal = _single_obstacle_world(rng, n_agents, spacing, obstacle)
+    box, starts, goal = _single_obstacle_world(rng, n_agents, spacing, obstacle, formation)
     w = make_world(
         boxes=[box], bounds=WALL_BOUNDS, starts=starts, goal=goal, capacity=WALL_CAPACITY
     )
@@ -916,7 +969,9 @@ def wall(seed, n_agents: int = 9, spacing: float = CLUSTER_SPACING) -> World:
 PILLAR_SIDE = 2.5 / math.sqrt(2.0)  # square cuboid of 2.5 m diagonal
 
 
-def pillar(seed, n_agents: int = 6, spacing: float = CLUSTER_SPACING) -> World:
+def pillar(
+    seed, n_agents: int = 6, spacing: float = CLUSTER_SPACING, formation: str = "planar"
+) -> World:
     """Ablation: one infinitely tall square cuboid of 2.5 m diagonal (1.77 m side, random yaw),
     centre within ±0.4 m of the start→goal line; layout otherwise as ``wall``."""
     rng = _rng(seed, 202)
@@ -930,7 +985,7 @@ def pillar(seed, n_agents: int = 6, spacing: float = CLUSTER_SPACING) -> World:
             rng.uniform(0, math.pi / 2),
         )
 
-    box, starts, goal = _single_obstacle_world(rng, n_agents, spacing, obstacle)
+    box, starts, goal = _single_obstacle_world(rng, n_agents, spacing, obstacle, formation)
     w = make_world(
         boxes=[box], bounds=WALL_BOUNDS, starts=starts, goal=goal, capacity=WALL_CAPACITY
     )
@@ -940,39 +995,90 @@ def pillar(seed, n_agents: int = 6, spacing: float = CLUSTER_SPACING) -> World:
 PILLARS_CAPACITY = (64, 64, 1)
 PILLARS_FIELD_X = (12.0, 42.0)  # depth of the obstacle field (obstacle centres)
 PILLARS_FIELD_Y = (-15.0, 15.0)
-PILLARS_LATTICE = 5.2  # centre spacing of the hexagonal lattice (m)
-PILLARS_JITTER = 0.5  # uniform jitter of each centre (m, per axis)
+PILLARS_LATTICE = 5.2  # layout "lattice": centre spacing of the hexagonal lattice (m)
+PILLARS_JITTER = 0.5  # layout "lattice": uniform jitter of each centre (m, per axis)
+PILLARS_MIN_GAP = 2.5  # layout "random": minimum gap between bounding circles (m)
+PILLARS_DARTS = 4000  # layout "random": candidate centres thrown (saturates the field)
 PILLAR_DIAGONAL = 2.0
+PILLARS_LAYOUTS = ("random", "lattice")
 
 
-def pillars(seed, n_agents: int = 9, spacing: float = CLUSTER_SPACING) -> World:
-    """Experiment 2: a field of infinitely tall obstacles of 2 m diagonal, half square cuboids
-    (1.414 m side, random yaw) and half cylinders (2 m diameter), on a jittered hexagonal
-    lattice (5.2 m centre spacing, ±0.5 m jitter, random phase) over x ∈ [12, 42],
-    y ∈ [-15, 15], about 40 obstacles: nearest-neighbour edge-to-edge gaps 2.2-3.9 m, median
-    2.9 m (measured over seeds 0-5, see the tests). Start cluster at x ≈ 5.5,
-    goal at x ∈ [47, 52]; lateral offsets in ±6 m; altitude 3 m."""
-    rng = _rng(seed, 303)
+def _add_pillar(rng, cx, cy, boxes: list, cylinders: list) -> None:
+    """A 2 m-diagonal obstacle at (cx, cy): a square cuboid (random yaw) or a cylinder, 50/50."""
+    if rng.uniform() < 0.5:
+        side = PILLAR_DIAGONAL / math.sqrt(2.0)
+        boxes.append(_tall_box(cx, cy, side, side, rng.uniform(0.0, math.pi / 2)))
+    else:
+        cylinders.append(_tall_cylinder(cx, cy, PILLAR_DIAGONAL / 2.0))
+
+
+def _lattice_pillars(rng, boxes: list, cylinders: list) -> None:
+    """Jittered hexagonal lattice (5.2 m spacing, ±0.5 m jitter, random phase)."""
     s = PILLARS_LATTICE
     dx = s * math.sqrt(3.0) / 2.0
     phase = rng.uniform(0.0, 1.0, 2) * np.array([dx, s])
-    boxes, cylinders = [], []
     x = PILLARS_FIELD_X[0] + phase[0] * 0.25
     row = 0
     while x <= PILLARS_FIELD_X[1]:
         y = PILLARS_FIELD_Y[0] + (phase[1] + 0.5 * s * (row % 2)) % s
         while y <= PILLARS_FIELD_Y[1]:
             cx, cy = np.array([x, y]) + rng.uniform(-PILLARS_JITTER, PILLARS_JITTER, 2)
-            if rng.uniform() < 0.5:
-                side = PILLAR_DIAGONAL / math.sqrt(2.0)
-                boxes.append(_tall_box(cx, cy, side, side, rng.uniform(0.0, math.pi / 2)))
-            else:
-                cylinders.append(_tall_cylinder(cx, cy, PILLAR_DIAGONAL / 2.0))
+            _add_pillar(rng, cx, cy, boxes, cylinders)
             y += s
         x += dx
         row += 1
+
+
+def poisson_disk_centres(rng, min_distance: float, n_darts: int, x_range, y_range, cap: int):
+    """Random sequential (dart-throwing) Poisson-disk sample: ``n_darts`` uniform candidates
+    in the rectangle, each kept when at least ``min_distance`` from every kept one, at most
+    ``cap`` kept. f64[n, 2]."""
+    darts = rng.uniform([x_range[0], y_range[0]], [x_range[1], y_range[1]], (n_darts, 2))
+    kept = np.empty((cap, 2))
+    n = 0
+    for p in darts:
+        if n == cap:
+            break
+        if n == 0 or np.min(np.sum((kept[:n] - p) ** 2, axis=1)) >= min_distance**2:
+            kept[n] = p
+            n += 1
+    return kept[:n]
+
+
+def pillars(
+    seed, n_agents: int = 9, spacing: float = CLUSTER_SPACING, formation: str = "planar",
+    layout: str = "random",
+) -> World:  # fmt: skip
+    """Experiment 2: a field of infinitely tall obstacles of 2 m diagonal, half square cuboids
+    (1.414 m side, random yaw) and half cylinders (2 m diameter), over x ∈ [12, 42],
+    y ∈ [-15, 15]. Start cluster at x ≈ 5.5, goal at x ∈ [47, 52]; lateral offsets in ±6 m;
+    altitude 3 m.
+
+    layout "random" (default; the paper's "randomly placed ... ~3 m apart"): centres by
+    dart-throwing Poisson-disk sampling (`poisson_disk_centres`, 4000 darts, which saturates
+    the field) with bounding circles at least 2.5 m apart (so every edge-to-edge gap is
+    >= 2.5 m). We read "~3 m apart" as the gap to the nearest neighbour, the space a drone
+    flies through, being about 3 m: measured over seeds 0-99 (docs/results/pillars_gaps.md,
+    `python -m goflock_jax.sweeps.pillars_gaps`), 32-40 obstacles (median 35), exact
+    nearest-neighbour edge-to-edge gaps 2.50-5.41 m, median 2.87 m, mean 2.98 m, 89 % in
+    2.5-3.5 m. layout "lattice": the jittered hexagonal lattice of earlier versions (5.2 m
+    spacing, ±0.5 m jitter, random phase; docs/results/pillars_gaps_lattice.md).
+    """
+    if layout not in PILLARS_LAYOUTS:
+        raise ValueError(f"layout {layout!r}; allowed: {list(PILLARS_LAYOUTS)}")
+    rng = _rng(seed, 303)
+    boxes, cylinders = [], []
+    if layout == "lattice":
+        _lattice_pillars(rng, boxes, cylinders)
+    else:
+        centres = poisson_disk_centres(
+            _rng(seed, 304), PILLAR_DIAGONAL + PILLARS_MIN_GAP, PILLARS_DARTS,
+            PILLARS_FIELD_X, PILLARS_FIELD_Y, min(PILLARS_CAPACITY[:2]),
+        )  # fmt: skip
+        for cx, cy in centres:
+            _add_pillar(rng, cx, cy, boxes, cylinders)
     z = NOMINAL_ALTITUDE
-    starts = _cluster(rng, n_agents, (5.5, rng.uniform(-6.0, 6.0)), z, spacing)
+    starts = start_cluster(rng, n_agents, (5.5, rng.uniform(-6.0, 6.0)), z, spacing, formation)
     goal = [rng.uniform(47.0, 52.0), rng.uniform(-6.0, 6.0), z]
     w = make_world(
         boxes=boxes, cylinders=cylinders, bounds=PILLARS_BOUNDS, starts=starts, goal=goal,
@@ -992,7 +1098,10 @@ FOREST_ALTITUDE = (3.0, 12.0)
 CANOPY_MIN_Z = 4.0  # ellipsoids centred above this are canopies (below: bushes)
 
 
-def forest(seed, layout: int = 0, n_agents: int = 9, spacing: float = CLUSTER_SPACING) -> World:
+def forest(
+    seed, layout: int = 0, n_agents: int = 9, spacing: float = CLUSTER_SPACING,
+    formation: str = "planar",
+) -> World:  # fmt: skip
     """Forest (realistic-environment test). ``layout`` (int >= 0; the paper uses two) fixes the
     trees and bushes, ``seed`` the start cluster and goal.
 
@@ -1055,8 +1164,9 @@ def forest(seed, layout: int = 0, n_agents: int = 9, spacing: float = CLUSTER_SP
     ground = {"center": [28.0, 0.0, -0.5], "size": [200.0, 200.0, 1.0], "yaw": 0.0}
 
     rng = _rng(seed, 405)
-    z0 = rng.uniform(FOREST_ALTITUDE[0] + CLUSTER_Z_JITTER, FOREST_ALTITUDE[1] - CLUSTER_Z_JITTER)
-    starts = _cluster(rng, n_agents, (4.0, rng.uniform(-8.0, 8.0)), z0, spacing)
+    half = cluster_half_height(formation, spacing)  # the start cluster stays in [3, 12] m
+    z0 = rng.uniform(FOREST_ALTITUDE[0] + half, FOREST_ALTITUDE[1] - half)
+    starts = start_cluster(rng, n_agents, (4.0, rng.uniform(-8.0, 8.0)), z0, spacing, formation)
     goal = [rng.uniform(51.0, 53.0), rng.uniform(-8.0, 8.0), rng.uniform(*FOREST_ALTITUDE)]
     w = make_world(
         boxes=[ground], cylinders=cylinders, ellipsoids=ellipsoids, bounds=FOREST_BOUNDS,

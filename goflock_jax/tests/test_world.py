@@ -748,8 +748,10 @@ def _delaunay_gaps(outl, max_gap=6.0):
 
 
 def test_pillars_gap_statistics():
+    """Random layout: every nearest-neighbour gap (dense outlines, independent of the
+    generator's bounding circles) >= the 2.5 m minimum; typical gap about 3 m."""
     gaps, counts = [], []
-    for seed in range(3):
+    for seed in range(4):
         w = W.pillars(seed)
         nb, nc = int(w.box_mask.sum()), int(w.cyl_mask.sum())
         counts.append((nb, nc))
@@ -760,12 +762,74 @@ def test_pillars_gap_statistics():
         np.testing.assert_allclose(np.asarray(w.cyl_radius)[np.asarray(w.cyl_mask)], 1.0)
         gaps.append(_nn_gaps(_outlines_2d(w)))
     g = np.concatenate(gaps)
-    # measured over seeds 0-5: min 2.2, median 2.9, max 3.9 m
-    assert g.min() > 1.9 and g.max() < 4.5 and 2.5 < np.median(g) < 3.3, np.percentile(
-        g, [0, 50, 100]
+    # docs/results/pillars_gaps.md (seeds 0-99): min 2.50, median 2.87, mean 2.98, max 5.41 m
+    assert g.min() >= W.PILLARS_MIN_GAP - 0.01, g.min()
+    assert 2.6 < np.median(g) < 3.2 and 2.7 < g.mean() < 3.3, np.percentile(g, [0, 50, 100])
+    assert np.mean(g <= 3.5) > 0.8
+    assert all(30 <= nb + nc <= 64 for nb, nc in counts)
+
+
+def test_pillars_gaps_script_agrees_with_dense_outlines():
+    """The documented gap table's exact 2D gaps equal the dense-outline gaps (to 1 cm)."""
+    from goflock_jax.sweeps import pillars_gaps
+
+    for seed, layout in ((0, "random"), (1, "lattice")):
+        w = W.pillars(seed, layout=layout)
+        np.testing.assert_allclose(
+            pillars_gaps.nearest_gaps(w), _nn_gaps(_outlines_2d(w)), atol=0.01
+        )
+
+
+def test_pillars_random_is_a_poisson_disk_field():
+    """Centres inside the field, bounding circles >= 2 m + 2.5 m apart; the same seed gives the
+    same field, another seed another one; fixed capacity; the lattice layout stays available."""
+    w = W.pillars(7)
+    c = np.concatenate([np.asarray(w.box_center)[np.asarray(w.box_mask), :2],
+                        np.asarray(w.cyl_center)[np.asarray(w.cyl_mask)]])  # fmt: skip
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c)) * 1e9
+    assert d.min() >= W.PILLAR_DIAGONAL + W.PILLARS_MIN_GAP - 1e-5
+    assert np.all((c[:, 0] >= 12) & (c[:, 0] <= 42) & (np.abs(c[:, 1]) <= 15))
+    again = W.pillars(7)
+    for name in W._fields():
+        np.testing.assert_array_equal(
+            np.asarray(getattr(w, name)), np.asarray(getattr(again, name))
+        )
+    assert not np.array_equal(np.asarray(W.pillars(8).cyl_center), np.asarray(w.cyl_center))
+    assert (
+        W.world_capacity(w)
+        == W.PILLARS_CAPACITY
+        == W.world_capacity(W.pillars(7, layout="lattice"))
     )
-    assert np.mean((g >= 2) & (g <= 4)) > 0.95
-    assert all(35 <= nb + nc <= 64 for nb, nc in counts)
+    # The lattice: ~40 obstacles on rows 4.5 m apart along x (5.2 m · √3/2), ±0.5 m jitter.
+    lat = W.pillars(7, layout="lattice")
+    assert 36 <= int(lat.box_mask.sum() + lat.cyl_mask.sum()) <= 44
+    with pytest.raises(ValueError, match="layout"):
+        W.pillars(0, layout="hex")
+    # every pillar world is valid (starts clear of obstacles, goal inside the bounds)
+    for seed in range(3):
+        W.validate_world(W.pillars(seed))
+
+
+def test_start_formations():
+    """planar: one altitude layer (±0.2 m); cluster3d: the centre and 8 corners of a cube whose
+    body diagonal is 2 x spacing, so every drone is `spacing` from the central one."""
+    off = W.bcc_offsets(9, 2.75)
+    a = 2 * 2.75 / math.sqrt(3)
+    np.testing.assert_allclose(off[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.sort(np.abs(off[1:]), axis=0), np.full((8, 3), a / 2))
+    np.testing.assert_allclose(np.linalg.norm(off[1:], axis=1), 2.75)
+    for gen in (W.wall, W.pillar, W.pillars, W.forest):
+        flat, cube = gen(3), gen(3, formation="cluster3d")
+        z_flat, z_cube = np.asarray(flat.starts)[:, 2], np.asarray(cube.starts)[:, 2]
+        assert np.ptp(z_flat) <= 0.4 + 1e-6
+        assert np.ptp(z_cube) > a - 0.4 - 1e-6
+        s = np.asarray(cube.starts)
+        dist = np.linalg.norm(s[:, None] - s[None], axis=-1) + np.eye(len(s)) * 1e9
+        assert dist.min() > 2.0
+        W.validate_world(cube)
+        np.testing.assert_array_equal(np.asarray(cube.goal), np.asarray(flat.goal))
+    with pytest.raises(ValueError, match="formation"):
+        W.wall(0, formation="sphere")
 
 
 def _canopy_cover(w, cell=0.1):
