@@ -12,6 +12,8 @@ Definitions (paper, Simulation Setup and Evaluation Metrics):
 - collision: an obstacle within ``collision_radius`` (0.30 m) of a drone's centre, or two
   drones' centres closer than that, at any tick of the episode.
 - success: arrived and no collision. time_to_goal = T for successful runs.
+- summaries (`summarise`): D, CS, AV over the successful runs, and over every run
+  (``all_runs``, the paper's Table 2 averages every run).
 """
 
 from __future__ import annotations
@@ -118,8 +120,11 @@ def time_series(cfg: Config, traj: Trajectory) -> dict[str, np.ndarray]:
 
 SUMMARY_METRICS = ("D", "CS", "AV", "min_interagent", "min_obstacle", "time_to_goal")
 # D, CS, AV and time to goal describe a flight that reached the goal: summarised over the
-# successful runs. Safety distances are summarised over every run.
+# successful runs. Safety distances are summarised over every run. The paper's Experiments 1
+# and 2 have no notion of success and average every run: D, CS and AV over all runs are given
+# as well (``all_runs``; a run that never arrives is measured up to its last tick).
 SUCCESS_ONLY = {"D", "CS", "AV", "time_to_goal"}
+ALL_RUNS_METRICS = ("D", "CS", "AV")
 
 
 def mean_std_ci(values) -> dict:
@@ -152,8 +157,14 @@ def summarise(rows) -> dict:
     out = {"n_runs": n, "success_rate": rate("success"), "collision_rate": rate("collision")}
     out["obstacle_collision_rate"] = rate("obstacle_collision")
     out["interagent_collision_rate"] = rate("interagent_collision")
+    if n and "arrived" in cols:
+        out["arrival_rate"] = rate("arrived")
     success = cols["success"].astype(bool) if n else np.zeros(0, bool)
     for name in SUMMARY_METRICS:
         values = cols[name].astype(np.float64) if n else np.zeros(0)
         out[name] = mean_std_ci(values[success] if name in SUCCESS_ONLY else values)
+    out["all_runs"] = {
+        name: mean_std_ci(cols[name].astype(np.float64) if n else np.zeros(0))
+        for name in ALL_RUNS_METRICS
+    }
     return out

@@ -117,3 +117,35 @@ def test_summary_statistics():
     assert summary["success_rate"] == 0.5 and summary["collision_rate"] == 0.5
     assert summary["D"]["mean"] == 1.0 and summary["D"]["n"] == 1  # success only
     assert summary["min_obstacle"]["n"] == 2
+
+
+def test_summary_all_runs_against_numpy_scipy():
+    """all_runs: D, CS, AV over every run (failed ones included), mean / ddof-1 std / Student-t
+    CI computed here with NumPy and SciPy; the success-only figures keep the successful runs."""
+    from scipy import stats
+
+    rng = np.random.default_rng(5)
+    n = 11
+    success = rng.uniform(size=n) < 0.6
+    cols = {
+        "success": success, "collision": ~success, "obstacle_collision": ~success,
+        "interagent_collision": np.zeros(n, bool), "arrived": np.ones(n, bool),
+        "D": rng.uniform(1, 5, n), "CS": rng.uniform(0.3, 1, n), "AV": rng.uniform(0.2, 2, n),
+        "min_interagent": rng.uniform(0.5, 2, n), "min_obstacle": rng.uniform(0, 2, n),
+        "time_to_goal": np.where(success, rng.uniform(10, 30, n), np.inf),
+    }  # fmt: skip
+    s = metrics.summarise(cols)
+    assert set(s["all_runs"]) == {"D", "CS", "AV"}
+    for name in ("D", "CS", "AV"):
+        x = cols[name]
+        mean, sd = x.mean(), x.std(ddof=1)
+        lo, hi = stats.t.interval(0.95, n - 1, loc=mean, scale=stats.sem(x))
+        got = s["all_runs"][name]
+        assert got["n"] == n
+        assert got["mean"] == pytest.approx(mean) and got["std"] == pytest.approx(sd)
+        assert got["ci95"] == pytest.approx([lo, hi])
+        assert s[name]["n"] == success.sum()
+        assert s[name]["mean"] == pytest.approx(x[success].mean())
+    assert s["arrival_rate"] == 1.0
+    empty = metrics.summarise({})
+    assert empty["all_runs"]["D"] == {"mean": None, "std": None, "ci95": [None, None], "n": 0}
