@@ -1,8 +1,12 @@
 """Experiment 2 (paper, Baseline Comparisons): a field of infinitely tall obstacles (2 m
-diagonal, ~3 m apart; world.pillars), 9 drones, φmax = 2 m/s, Baseline vs GO-Flock, paper
-gains. Default 200 runs per controller.
+diagonal, randomly placed ~3 m apart; world.pillars), 9 drones, φmax = 2 m/s, Baseline vs
+GO-Flock, paper gains. Default 200 runs per controller.
+
+One study per perception: ``pillars-depth`` (reported) and ``pillars-known`` (reference);
+flights go on after a collision (``--collision``, default contact). Study seed 1.
 
     python -m goflock_jax.sweeps.exp2 --out results/exp2 [--runs N] [--resume]
+        [--perception depth,known] [--collision contact|pass|stop]
 """
 
 from __future__ import annotations
@@ -11,19 +15,15 @@ import sys
 
 from goflock_jax.sweeps import common
 
-CONTROLLERS = ("baseline", "goflock")
+CONTROLLERS = common.EXPERIMENTS["exp2"]["controllers"]
 
 
 def studies(args) -> dict:
-    return {
-        "pillars": common.make_study(
-            args, "pillars", CONTROLLERS, n_agents=9, runs=args.runs, params={"phi_max": 2.0}
-        )
-    }
+    return common.experiment_studies(args, "exp2")
 
 
 def main(argv=None):
-    args = common.parser(__doc__, runs=200).parse_args(argv)
+    args = common.experiment_parser(__doc__, runs=200).parse_args(argv)
     return common.run_sweep("exp2", args, studies(args), argv)
 
 

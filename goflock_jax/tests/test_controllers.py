@@ -350,3 +350,33 @@ def test_eq1_axis_scaling_in_controllers():
         cfg = dataclasses.replace(Config(), eq1_scaling=scaling)
         view = view_of(pos, [one_percept()] * 4, cfg=cfg)
         np.testing.assert_allclose(law("baseline")(p2, view), want, rtol=1e-5, atol=1e-6)
+
+
+def test_rollout_default_is_the_texts_eq5_and_other_readings_differ():
+    """A flight at a wall: the default Config flies exactly as ``eq5_gate=obstacle``, while
+    ``eq5_gate=either`` and ``eq5_sides=obstacle-ward`` run (finite) and fly differently."""
+    from goflock_jax import sim
+    from goflock_jax import world as world_lib
+
+    world = world_lib.make_world(
+        boxes=[{"center": [9.0, 0.3, 0.0], "size": [1.0, 6.0, 100.0], "yaw": 0.1}],
+        bounds=[[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]],
+        starts=[[3.0, -1.5, 3.0], [3.0, 1.5, 3.0], [5.0, 0.0, 3.0]],
+        goal=[21.0, 0.0, 3.0], capacity=(1, 1, 1),
+    )  # fmt: skip
+    base = dataclasses.replace(Config(), grid_shape=(24, 16, 6), grid_cell=1.0, t_max=5.0,
+                               n_neighbours=2, path_steps=24)  # fmt: skip
+    key = jax.random.PRNGKey(0)
+
+    def fly(**reading):
+        cfg = dataclasses.replace(base, **reading)
+        return np.asarray(
+            jax.jit(sim.rollout, static_argnums=1)(make_params(), cfg, world, key).pos
+        )
+
+    default = fly()
+    np.testing.assert_array_equal(default, fly(eq5_gate="obstacle", eq5_sides="both"))
+    for reading in (dict(eq5_gate="either"), dict(eq5_sides="obstacle-ward")):
+        other = fly(**reading)
+        assert np.all(np.isfinite(other))
+        assert np.abs(other - default).max() > 1e-3, reading

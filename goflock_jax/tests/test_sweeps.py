@@ -1,43 +1,106 @@
 """The sweeps on tiny sizes: the settings each fixes, outputs, resume, and the results page."""
 
 import csv
+import dataclasses
 import json
 
 import pytest
 
-from goflock_jax.sweeps import ablation, common, exp1, exp2, forest, report
+from goflock_jax.params import Config, params_to_dict
+from goflock_jax.sweeps import ablation, common, exp1, exp2, forest, readings, report
 
 
 def args_of(module, argv, runs):
-    p = common.parser("test", runs=runs)
     if module is forest:
+        p = common.parser("test", runs=runs)
         p.add_argument("--perception", default="depth")
+    elif module is readings:
+        p = common.parser("test", runs=runs, seed=common.EVALUATION_SEED)
+        p.add_argument("--readings", default=None)
+        p.add_argument("--experiments", default=None)
+    else:
+        p = common.experiment_parser("test", runs=runs)
     return p.parse_args(argv)
+
+
+COLLISION = common.collision_config(common.REPORTED_COLLISION) if "collision_response" in {
+    f.name for f in dataclasses.fields(Config)} else {}  # fmt: skip
 
 
 def test_each_sweep_fixes_the_papers_settings(tmp_path):
     out = ["--out", str(tmp_path)]
-    (s1,) = exp1.studies(args_of(exp1, out, 200)).values()
-    assert (s1.scenario, s1.controllers, s1.n_agents, s1.runs) == (
-        "wall", ("mcguire", "goflock"), 9, 200)  # fmt: skip
-    (s2,) = exp2.studies(args_of(exp2, out, 200)).values()
+    if not COLLISION:  # before Config.collision_response exists, test with pass
+        out += ["--collision", "pass"]
+    s1 = exp1.studies(args_of(exp1, out, 200))
+    assert list(s1) == ["wall-depth", "wall-known"]
+    for perception, s in zip(("depth", "known"), s1.values(), strict=True):
+        assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed) == (
+            "wall", ("mcguire", "goflock"), 9, 200, common.EVALUATION_SEED)  # fmt: skip
+        assert s.cfg.perception == perception
+        for field, value in COLLISION.items():
+            assert getattr(s.cfg, field) == value
+    assert common.EVALUATION_SEED != common.TUNING_SEED
+    s2 = exp2.studies(args_of(exp2, out, 200))["pillars-depth"]
     assert (s2.scenario, s2.controllers, s2.n_agents) == ("pillars", ("baseline", "goflock"), 9)
-    assert float(s2.params.phi_max) == 2.0
-    (sa,) = ablation.studies(args_of(ablation, out, 100)).values()
+    assert float(s2.params.phi_max) == 2.0 and s2.cfg.perception == "depth"
+    sa = ablation.studies(args_of(ablation, out, 100))["pillar-depth"]
     assert (sa.scenario, sa.n_agents, sa.cfg.n_neighbours, float(sa.params.tau)) == (
         "pillar", 6, 3, 2.0)  # fmt: skip
-    assert sa.controllers == ("ablation-1", "ablation-2", "ablation-3")
-    assert sa.cfg.stop_on_collision is False and sa.runs == 100
-    fs = forest.studies(args_of(forest, out + ["--perception", "known"], 100))
+    assert sa.controllers == ("ablation-1", "ablation-2", "ablation-3") and sa.runs == 100
+    fs = forest.studies(args_of(forest, ["--out", str(tmp_path), "--perception", "known"], 100))
     assert [float(s.params.phi_max) for s in fs.values()] == [1.0, 2.0]
     assert all(s.runs == 200 and s.scenario == "forest" and s.n_agents == 9 for s in fs.values())
-    # --set and --controllers pass through; bad values are clear errors.
-    s = exp2.studies(args_of(exp2, out + ["--set", "t_max=5", "--controllers", "goflock"], 2))
-    assert s["pillars"].cfg.t_max == 5.0 and s["pillars"].controllers == ("goflock",)
+    # --set, --perception and --controllers pass through; bad values are clear errors.
+    argv = out + ["--set", "t_max=5", "--controllers", "goflock", "--perception", "known"]
+    s = exp2.studies(args_of(exp2, argv, 2))
+    assert list(s) == ["pillars-known"]
+    assert s["pillars-known"].cfg.t_max == 5.0 and s["pillars-known"].controllers == ("goflock",)
     with pytest.raises(ValueError, match="this sweep runs"):
         exp1.studies(args_of(exp1, out + ["--controllers", "baseline"], 2))
     with pytest.raises(ValueError, match="unknown field"):
         exp1.studies(args_of(exp1, out + ["--set", "nope=1"], 2))
+    with pytest.raises(ValueError, match="--perception"):
+        exp1.studies(args_of(exp1, out + ["--perception", "sonar"], 2))
+
+
+def test_readings_change_one_factor_at_a_time(tmp_path):
+    """Every reading's studies equal the default's but for the one field it names."""
+    argv = ["--out", str(tmp_path)]
+    if not COLLISION:
+        argv += ["--readings", ",".join(r for r in readings.READINGS if "contact" not in r)]
+    try:
+        st = readings.studies(args_of(readings, argv, 100))
+    except ValueError:  # the default needs collision_response = contact
+        pytest.skip("Config.collision_response is not merged yet")
+    default = {k.split("/")[1]: v for k, v in st.items() if k.startswith("default/")}
+    assert list(default) == ["exp2", "ablation", "exp1"]
+    assert default["exp2"].cfg.perception == "depth"
+    changed = {
+        "eq5_gate-either": ("cfg", "eq5_gate", "either"),
+        "eq5_sides-obstacle-ward": ("cfg", "eq5_sides", "obstacle-ward"),
+        "eq1_scaling-axis": ("cfg", "eq1_scaling", "axis"),
+        "beta-0.1": ("params", "beta", 0.1),
+        "beta-0.6": ("params", "beta", 0.6),
+        "start_formation-cluster3d": ("cfg", "start_formation", "cluster3d"),
+        "collision_response-stop": ("cfg", "collision_response", "stop"),
+        "collision_response-pass": ("cfg", "collision_response", "pass"),
+        "perception-known": ("cfg", "perception", "known"),
+    }
+    assert set(changed) | {"default"} == set(readings.READINGS)
+    for key, study in st.items():
+        reading, experiment = key.split("/")
+        ref = default[experiment]
+        assert (study.scenario, study.controllers, study.runs, study.seed) == (
+            ref.scenario, ref.controllers, 100, common.EVALUATION_SEED)  # fmt: skip
+        if reading == "default":
+            continue
+        where, field, value = changed[reading]
+        mine = dataclasses.asdict(study.cfg) | params_to_dict(study.params)
+        theirs = dataclasses.asdict(ref.cfg) | params_to_dict(ref.params)
+        assert mine[field] == pytest.approx(value) and theirs[field] != mine[field]
+        assert {k for k in mine if mine[k] != theirs[k]} == {field}, reading
+    with pytest.raises(ValueError, match="--readings"):
+        readings.studies(args_of(readings, ["--out", "x", "--readings", "nope"], 2))
 
 
 def test_forest_unknown_perception_says_what_to_do(tmp_path, capsys):
