@@ -159,6 +159,9 @@ def summarise(rows) -> dict:
     out["interagent_collision_rate"] = rate("interagent_collision")
     if n and "arrived" in cols:
         out["arrival_rate"] = rate("arrived")
+        # neither arrived nor collided: stuck until the time limit
+        out["timeout_rate"] = float(np.mean(~cols["arrived"].astype(bool) & ~cols["collision"]
+                                            .astype(bool)))  # fmt: skip
     success = cols["success"].astype(bool) if n else np.zeros(0, bool)
     for name in SUMMARY_METRICS:
         values = cols[name].astype(np.float64) if n else np.zeros(0)

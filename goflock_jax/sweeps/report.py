@@ -1,27 +1,31 @@
-"""Regenerate docs/results.md from the sweep outputs.
+"""Regenerate docs/results.md from the committed small summary files under docs/results/data/.
 
-    python -m goflock_jax.sweeps.report --results results --out docs/results.md
+    python -m goflock_jax.sweeps.report [--results RESULTS] [--data docs/results/data]
+        [--out docs/results.md]
 
-Reads RESULTS/{exp1,exp2,ablation,forest}/ (each written by its sweep; a missing one is
-reported as not run) and, where present, the sensitivity runs RESULTS/exp1-eq5 and
-RESULTS/exp2-eq5 (Baseline/McGuire with ``baseline_eq5=true``). Every number in the page is
-computed here from runs.csv / summary.json / sweep.json; the figures are copied next to the
-page (``docs/results/*.png``).
+With ``--results`` the sweep outputs in RESULTS/{exp1,exp2,ablation,forest,readings}/ are first
+collected into DATA (`collect`): per study its study.json, a summary.json recomputed from its
+runs.csv (so an unfinished study counts the runs it has), for the forest a per-layout
+summary (layouts.json), and each sweep's sweep.json; the main studies' figures are copied to
+docs/results/*.png. The page is then built from DATA alone (`build`): every number in it is
+computed here from those files, never typed in.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from goflock_jax import metrics
+from goflock_jax.experiment import read_runs
 
+SWEEPS = ("exp1", "exp2", "ablation", "forest", "readings")
 # The paper's Table 2 (mean ± std over 20 / 30 runs).
 PAPER_TABLE2 = {
     ("exp1", "mcguire"): {"D": (2.27, 0.14), "CS": (0.78, 0.04), "AV": (1.17, 0.10)},
@@ -31,153 +35,126 @@ PAPER_TABLE2 = {
 }
 PAPER_RUNS = {"exp1": 20, "exp2": 30, "ablation": 20, "forest": 30}
 LABEL = {
-    "mcguire": "McGuire et al. (ours: reconstruction)",
+    "mcguire": "McGuire et al. (our reconstruction)",
     "goflock": "GO-Flock",
     "baseline": "Baseline",
     "ablation-1": "(1) no obstacle repulsion",
     "ablation-2": "(2) w2 only",
     "ablation-3": "(3) w3/w4 only",
 }
-STUDY_DIR = {"exp1": "exp1/wall", "exp2": "exp2/pillars", "ablation": "ablation/pillar"}
+SCENARIO = {"exp1": "wall", "exp2": "pillars", "ablation": "pillar"}
+REPORTED, REFERENCE = "depth", "known"
+# Similarity margin of "similar dispersion" (Exp. 1): the 95 % CI of GO-Flock's mean D minus
+# McGuire's must lie within ±10 % of McGuire's mean D.
+SIMILAR_MARGIN = 0.10
 
-# Hand-written explanations, one per row of the tables (keyed by sweep, controller, metric),
-# written after reading the measured numbers; the numbers themselves are generated.
-_PUSHED_IN = (
-    "with eq. 5 off nothing removes the drones' mutual repulsion (eq. 2, up to φn·τ = 18 m/s "
-    "per neighbour) from the front drones' command, and it beats the w2 repulsion (at most "
-    "φo = 12 m/s): the drones behind push the front ones into the obstacle, on top of the "
-    "head-on overshoot past the 0.75 m point where φg and φo balance (one drone alone stops at "
-    "0.5 m)"
-)
-NOTES: dict[tuple, str] = {
-    ("exp1", "mcguire", "success"): (
-        f"every flight hits the wall at ≈ 4.3 s, before any drone is stuck long enough to be "
-        f"siphoned: {_PUSHED_IN}. No siphon gain (1-8 m/s tried) changes it; the paper's "
-        "McGuire flights evidently flew, see the sensitivity rows for the other Baseline reading"
-    ),
-    ("exp1", "goflock", "D"): (
-        "higher than the paper: ours splits into two groups around the 5 m wall (each drone's "
-        "w1 on its nearer tangent; run 0 in the figure: D(t) peaks at 5.2 m, and the small "
-        "spread over runs says this is the rule), which the paper calls occasional (Fig. 4A)"
-    ),
-    (
-        "exp1",
-        "goflock",
-        "CS",
-    ): "slightly below the paper; dips where the two groups part and rejoin",
-    ("exp1", "goflock", "AV"): (
-        "higher than the paper: our point-mass drones track the command with a 0.3 s lag and "
-        "cruise near φmax = 2 m/s; we think the paper's PyBullet drones fly slower"
-    ),
-    ("exp2", "baseline", "success"): f"every flight hits a pillar at ≈ 5 s: {_PUSHED_IN}",
-    ("exp2", "goflock", "D"): (
-        "higher than the paper: our field (2 m obstacles on a 5.2 m jittered lattice, gaps "
-        "2.2-3.9 m) splits the flock around pillars several times per flight"
-    ),
-    ("exp2", "goflock", "CS"): "slightly below the paper's 0.90, inside its ± 0.08",
-    ("exp2", "goflock", "AV"): "the paper's 3.20 exceeds φmax and cannot be matched (see below)",
-    ("exp2", "goflock", "success"): "two flights had two drones closer than 0.30 m",
-    (
-        "ablation",
-        "ablation-1",
-    ): "reproduced: with no repulsion cohesion carries drones into the pillar",
-    ("ablation", "ablation-2"): (
-        "not reproduced (the paper: consistently failed). With the exact w2 of the known map, "
-        "eq. 4's w2 term plus eq. 5 along p̂(i−w2) removes every neighbour component toward the "
-        "pillar inside σs, so cohesion cannot pull a drone in; in the figure's run the flock "
-        "passes on one side as one group, so the paper's failure (a split subgroup drawn into "
-        "the obstacle) does not arise. The remaining failures are time-outs"
-    ),
-    ("ablation", "ablation-3"): (
-        "mostly reproduced: ≥ 95 % success, but one flight had an inter-agent collision "
-        "(τ = 2 m and no w2 term: drones pass close to each other when the groups rejoin)"
-    ),
-    ("exp2-eq5", "baseline"): (
-        "its CS is close to the paper's 0.74, its AV well above the paper's 0.98, and its D "
-        "below GO-Flock's: it crosses the field as one group along the straight line while "
-        "GO-Flock's tangent waypoints split the flock around pillars"
-    ),
-    ("exp1-eq5", "mcguire"): (
-        "we think (not inspected run by run) the collisions are the paper's Fig. 4D mode: a "
-        "siphon toward a free drone that has "
-        "already passed drags stuck drones into the wall's end"
-    ),
-    ("forest",): (
-        "The sweep's default: 100 runs per layout and speed with depth perception "
-        "(`python -m goflock_jax.sweeps.forest --out results/forest`, resumable; 521 s for the "
-        "last 152 flights at 1 m/s and 354 s for the 200 at 2 m/s on the 2 cores, ~180 "
-        "drone-s of flight per second). Every failure but one is an obstacle collision, and "
-        "17 of the 19 happen in layout 0 (why that layout is harder was not inspected run by "
-        "run); every plan converged. Obstacle collisions include the ground as well as trees "
-        "(runs.csv does not separate them)."
-    ),
-    ("discussion",): (
-        "*The Baseline.* Read with eq. 5 dropped together with w3/w4 (w1 = g, eq. 4's w2 term "
-        "only; `--set baseline_eq5=false`, the first table) the Baseline, and McGuire's "
-        "siphoning built on it, collide in every flight of Experiments 1 and 2 (all 200 + 200 "
-        "runs), a few seconds after the start: "
-        + _PUSHED_IN
-        + ". Its Table 2 cells are then empty, since D, CS and AV are taken over successful "
-        "flights. The paper's Baseline evidently flew, and its text says 'the baseline follows "
-        "Eqs. 1-5', so the shipped Baseline keeps eq. 5 along the only obstacle direction left, "
-        "p̂(i−w2) (`baseline_eq5 = true`, the default; the second table). With it McGuire's CS "
-        "and AV land close to the paper's (0.78, 1.17 m/s), which supports this reading. The "
-        "sweeps in the first table were run before the default changed and pin "
-        "`baseline_eq5=false` in their study.json; the second table's were run with "
-        "`--set baseline_eq5=true`.\n\n"
-        "*GO-Flock.* Our D is higher and our AV higher than the paper's in both experiments: "
-        "with the known map every drone gets the exact tangent w1, so the flock splits around "
-        "obstacles cleanly and often, and the point-mass drones (0.3 s velocity lag, 6 m/s² "
-        "limit) cruise close to φmax. CS is a few hundredths below the paper's.\n\n"
-        "*Ablation.* Mode 1 fails as in the paper and mode 3 succeeds; mode 2 does not fail "
-        "here. The paper blames mode 2's failures on cohesion drawing a split-off subgroup into "
-        "the obstacle; with an exact w2 and eq. 5 along p̂(i−w2), no neighbour term inside σs "
-        "points at the pillar, and in the run we looked at (the figure) the 6-drone flock with "
-        "τ = 2 m passes on one side as one group. "
-        "We thought the paper's mode-2 failures might need a late or noisy w2 and checked it "
-        "with depth perception (`python -m goflock_jax.sweeps.ablation --out "
-        "results/ablation-depth --set perception=depth --controllers ablation-2`, 100 runs, "
-        "45 s): mode 2 then succeeds in 88 % (6 obstacle collisions, 6 time-outs), mode 3 in "
-        "94 % (no obstacle collision, 6 inter-agent collisions); the voxel w2 does raise mode "
-        "2's obstacle collisions from 0 to 6 %, still far from 'most runs'. Slower "
-        "(rigid-body) dynamics were not tried."
-    ),
-}
+# Hand-written explanations (keyed by a section or a cell), written after reading the
+# measured numbers; the numbers themselves are generated.
+NOTES: dict[str, str] = {}
 
 
-def read_rows(study_dir: Path) -> list[dict]:
-    path = study_dir / "runs.csv"
-    if not path.exists():
-        return []
-    rows = []
-    with path.open() as f:
-        for r in csv.DictReader(f):
-            out = dict(r)
-            for k, v in r.items():
-                if v in ("True", "False"):
-                    out[k] = v == "True"
-                elif k not in ("controller", "world"):
-                    out[k] = float(v)
-            out["run"] = int(out["run"])
-            rows.append(out)
-    return rows
+# --------------------------------------------------------------------------------------------
+# Collecting the sweep outputs into small committed files
+# --------------------------------------------------------------------------------------------
 
 
-def by_controller(rows):
-    out = {}
-    for r in rows:
-        out.setdefault(r["controller"], []).append(r)
-    return out
+def _study_dirs(root: Path):
+    return sorted(p.parent for p in root.rglob("study.json"))
 
 
-def fmt_stat(s: dict, digits: int = 2) -> str:
-    if s["mean"] is None:
+def collect(results: Path, data: Path, figures: Path) -> list[str]:
+    """Summaries of every study under RESULTS into DATA; returns the studies collected."""
+    found = []
+    for sweep in SWEEPS:
+        src = results / sweep
+        if not src.is_dir():
+            continue
+        dst = data / sweep
+        dst.mkdir(parents=True, exist_ok=True)
+        if (src / "sweep.json").exists():
+            shutil.copyfile(src / "sweep.json", dst / "sweep.json")
+        for study in _study_dirs(src):
+            rel = study.relative_to(src)
+            out = dst / rel
+            out.mkdir(parents=True, exist_ok=True)
+            description = json.loads((study / "study.json").read_text())
+            cols = read_runs(study / "runs.csv")
+            summary = {c: _summary(cols, c) for c in description["controllers"]}
+            (out / "study.json").write_text(json.dumps(description, indent=2) + "\n")
+            (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            if sweep == "forest":
+                layouts = {
+                    str(layout): {
+                        c: _summary(cols, c, lambda cl, layout=layout: cl["run"] % 2 == layout)
+                        for c in description["controllers"]
+                    }
+                    for layout in (0, 1)
+                }
+                (out / "layouts.json").write_text(json.dumps(layouts, indent=2) + "\n")
+            found.append(f"{sweep}/{rel}")
+    figures.mkdir(parents=True, exist_ok=True)
+    for name, study in (("exp1", "wall-depth"), ("exp2", "pillars-depth"),
+                        ("ablation", "pillar-depth"), ("forest", "phi2")):  # fmt: skip
+        fig = results / name / study / "figure.png"
+        if fig.exists():
+            shutil.copyfile(fig, figures / f"{name}.png")
+    return found
+
+
+def _summary(cols: dict, controller: str, keep=None) -> dict:
+    if not cols:
+        return metrics.summarise({})
+    mask = cols["controller"] == controller
+    if keep is not None:
+        mask &= keep(cols)
+    return metrics.summarise({k: v[mask] for k, v in cols.items()})
+
+
+# --------------------------------------------------------------------------------------------
+# Reading the data
+# --------------------------------------------------------------------------------------------
+
+
+def load(data: Path, sweep: str, study: str) -> dict | None:
+    """{controller: summary} of DATA/<sweep>/<study>/, with "_config" its Config; or None."""
+    d = data / sweep / study
+    if not (d / "summary.json").exists():
+        return None
+    summary = json.loads((d / "summary.json").read_text())
+    if not any(s.get("n_runs") for s in summary.values()):
+        return None
+    summary["_config"] = json.loads((d / "study.json").read_text())["config"]
+    return summary
+
+
+def sweep_record(data: Path, sweep: str) -> dict:
+    path = data / sweep / "sweep.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def cell(data: Path, experiment: str, variant: str) -> dict | None:
+    """The summaries of one experiment under a variant: "reported" (the main sweep's depth
+    study), "known" (its known-map study) or a readings name."""
+    if variant == "reported":
+        return load(data, experiment, f"{SCENARIO[experiment]}-{REPORTED}")
+    if variant == "known":
+        return load(data, experiment, f"{SCENARIO[experiment]}-{REFERENCE}")
+    return load(data, "readings", f"{variant}/{experiment}")
+
+
+# --------------------------------------------------------------------------------------------
+# Statistics and formatting
+# --------------------------------------------------------------------------------------------
+
+
+def fmt_stat(s: dict | None, digits: int = 2) -> str:
+    if not s or s["mean"] is None:
         return "n/a"
     return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}"
 
 
-def fmt_ci(s: dict, digits: int = 2) -> str:
-    if s["mean"] is None:
+def fmt_ci(s: dict | None, digits: int = 2) -> str:
+    if not s or s["mean"] is None:
         return "n/a"
     lo, hi = s["ci95"]
     return f"[{lo:.{digits}f}, {hi:.{digits}f}]"
@@ -187,387 +164,468 @@ def pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:.0f} %"
 
 
-def rate_ci(k: int, n: int) -> str:
+def wilson(k: int, n: int) -> tuple[float, float]:
     """Wilson 95 % interval of a proportion k/n."""
-    if n == 0:
-        return "n/a"
     z = 1.96
     p = k / n
     den = 1 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return f"[{100 * max(0, mid - half):.0f}, {100 * min(1, mid + half):.0f}] %"
+    return max(0.0, mid - half), min(1.0, mid + half)
 
 
-def stat_over(rows, metric, keep):
-    return metrics.mean_std_ci([r[metric] for r in rows if keep(r)])
+def rate_text(rate, n: int) -> str:
+    if rate is None or not n:
+        return "n/a"
+    k = int(round(rate * n))
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} ({100 * rate:.0f} %, [{100 * lo:.0f}, {100 * hi:.0f}] %)"
 
 
-def failure_causes(rows) -> dict:
-    n = len(rows)
-    obs = sum(r["obstacle_collision"] for r in rows)
-    inter = sum(r["interagent_collision"] and not r["obstacle_collision"] for r in rows)
-    timeout = sum((not r["arrived"]) and not r["collision"] for r in rows)
-    return {"n": n, "obstacle": obs, "interagent_only": inter, "timeout": timeout}
-
-
-def sweep_record(results: Path, name: str) -> dict:
-    path = results / name / "sweep.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-def copy_figure(src: Path, figdir: Path, name: str) -> str | None:
-    if not src.exists():
+def welch(a: dict, b: dict) -> tuple[float, float, float] | None:
+    """Mean of a minus mean of b with its Welch 95 % CI, from {mean, std, n} summaries."""
+    if not a or not b or a["mean"] is None or b["mean"] is None or min(a["n"], b["n"]) < 2:
         return None
-    figdir.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(src, figdir / name)
-    return f"{figdir.name}/{name}"
+    va, vb = a["std"] ** 2 / a["n"], b["std"] ** 2 / b["n"]
+    diff = a["mean"] - b["mean"]
+    se = np.sqrt(va + vb)
+    if se == 0:
+        return diff, diff, diff
+    dof = (va + vb) ** 2 / (va**2 / (a["n"] - 1) + vb**2 / (b["n"] - 1))
+    half = float(stats.t.ppf(0.975, dof) * se)
+    return diff, diff - half, diff + half
 
 
-def table2_section(results: Path, figdir: Path, lines: list[str]) -> dict:
-    """Our Table 2 beside the paper's; returns the per-(exp, controller) stats for the claims."""
-    stats = {}
-    lines += ["## Table 2: Experiments 1 and 2", ""]
+# --------------------------------------------------------------------------------------------
+# The paper's claims, each a test on one cell (all-runs figures: the paper averages every run)
+# --------------------------------------------------------------------------------------------
+
+
+def _metric(c: dict, controller: str, metric: str, over: str):
+    s = c.get(controller)
+    if not s or not s.get("n_runs"):
+        return None
+    return s["all_runs"][metric] if over == "all" else s[metric]
+
+
+def _compare(c, metric, ours, theirs, sign, over):
+    """GO-Flock better than the other method: the difference's CI on the claimed side of 0."""
+    d = welch(_metric(c, ours, metric, over), _metric(c, theirs, metric, over))
+    if d is None:
+        return None, "n/a"
+    ok = d[2] < 0 if sign < 0 else d[1] > 0
+    return ok, f"{d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]"
+
+
+def _similar(c, over):
+    a, b = _metric(c, "goflock", "D", over), _metric(c, "mcguire", "D", over)
+    d = welch(a, b)
+    if d is None:
+        return None, "n/a"
+    margin = SIMILAR_MARGIN * b["mean"]
+    return (-margin <= d[1] and d[2] <= margin), f"{d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]"
+
+
+def _modes_fail(c, over):
+    rates = [1 - c[m]["success_rate"] for m in ("ablation-1", "ablation-2") if c.get(m)]
+    if len(rates) < 2 or any(r is None for r in rates):
+        return None, "n/a"
+    n = [c[m]["n_runs"] for m in ("ablation-1", "ablation-2")]
+    return all(r > 0.5 for r in rates), (
+        f"fail {pct(rates[0])} / {pct(rates[1])} (n {n[0]} / {n[1]})"
+    )
+
+
+def _mode3_succeeds(c, over):
+    s = c.get("ablation-3")
+    if not s or not s.get("n_runs"):
+        return None, "n/a"
+    ok = s["success_rate"] >= 0.95 and s["interagent_collision_rate"] == 0
+    return ok, (
+        f"success {pct(s['success_rate'])}, inter-agent {pct(s['interagent_collision_rate'])} "
+        f"(n {s['n_runs']})"
+    )
+
+
+# (key, experiment, claim text, test(cell, over) -> (verdict | None, numbers))
+CLAIMS = [
+    ("exp1-D", "exp1", "Exp. 1: D similar, GO-Flock vs McGuire (2.30 vs 2.27 m)", _similar),
+    ("exp1-CS", "exp1", "Exp. 1: CS higher for GO-Flock (0.93 vs 0.78)",
+     lambda c, o: _compare(c, "CS", "goflock", "mcguire", +1, o)),
+    ("exp1-AV", "exp1", "Exp. 1: AV higher for GO-Flock (1.25 vs 1.17 m/s)",
+     lambda c, o: _compare(c, "AV", "goflock", "mcguire", +1, o)),
+    ("exp2-D", "exp2", "Exp. 2: D lower for GO-Flock (2.60 vs 3.20 m)",
+     lambda c, o: _compare(c, "D", "goflock", "baseline", -1, o)),
+    ("exp2-CS", "exp2", "Exp. 2: CS higher for GO-Flock (0.90 vs 0.74)",
+     lambda c, o: _compare(c, "CS", "goflock", "baseline", +1, o)),
+    ("exp2-AV", "exp2", "Exp. 2: AV higher for GO-Flock (3.20 vs 0.98 m/s)",
+     lambda c, o: _compare(c, "AV", "goflock", "baseline", +1, o)),
+    ("abl-12", "ablation", "Ablation: modes 1 and 2 fail in most runs", _modes_fail),
+    ("abl-3", "ablation", "Ablation: mode 3 ≥ 95 % success, no inter-agent collision",
+     _mode3_succeeds),
+]  # fmt: skip
+CLAIM_RULES = (
+    "A comparison claim is reproduced when the Welch 95 % CI of GO-Flock's mean minus the "
+    "other method's lies entirely on the claimed side of 0 (shown: difference [CI]); "
+    f"'similar D' when that CI lies within ±{SIMILAR_MARGIN:.0%} of McGuire's mean D; the "
+    "ablation's 'consistently failed' when modes 1 and 2 each fail (collide or never arrive) "
+    "in more than half of their runs, and mode 3's claim when it succeeds in ≥ 95 % with no "
+    "inter-agent collision. Exp. 1/2 claims use D, CS and AV over **all runs** (the paper "
+    "averages every run). The rules were fixed before the runs."
+)
+
+
+def verdict(ok) -> str:
+    return "not run" if ok is None else ("**yes**" if ok else "**no**")
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+
+def _config_text(cfg: dict) -> str:
+    collision = cfg.get("collision_response")
+    if collision is None:
+        collision = "stop" if cfg.get("stop_on_collision", True) else "pass"
+    return f"{cfg['perception']}, {collision}"
+
+
+def runs_section(data: Path, lines: list[str]) -> None:
     lines += [
-        "D, CS and AV as the paper defines them (`goflock_jax.metrics`), per-run averages over "
-        "the flight to arrival, summarised over the **successful** runs (every drone within "
-        "3 m of g, no collision within 0.30 m); n is that number of runs. 95 % CI: Student t "
-        "on the mean. Success and collision rates are over all runs (Wilson 95 % CI).",
+        "## What was run (every cell and its run count)",
         "",
-        "| Exp. | method | metric | paper (mean ± std, n) | ours (mean ± std) | ours 95 % CI "
-        "| n | note |",
+        "| sweep | study | perception, collision response | runs per controller |",
+        "|---|---|---|---|",
+    ]
+    any_found = False
+    for sweep in SWEEPS:
+        root = data / sweep
+        if not root.is_dir():
+            continue
+        for study in _study_dirs(root):
+            summary = json.loads((study / "summary.json").read_text())
+            cfg = json.loads((study / "study.json").read_text())["config"]
+            counts = ", ".join(f"{c} {s['n_runs']}" for c, s in summary.items())
+            lines.append(
+                f"| {sweep} | {study.relative_to(root)} | {_config_text(cfg)} | {counts} |"
+            )
+            any_found = True
+    if not any_found:
+        lines.append("| — | nothing collected yet | | |")
+    lines.append("")
+
+
+def table2_section(data: Path, lines: list[str]) -> None:
+    rep = setting(data, "reported", "depth + contact")
+    pas = setting(data, "collision_response-pass", "depth + pass")
+    known = setting(data, "known", "known + contact")
+    lines += [
+        "## Table 2: Experiments 1 and 2",
+        "",
+        "Headline: **depth perception, collision_response = contact, D/CS/AV over all runs** "
+        "(the paper's flights used each drone's depth map, went on after a collision in "
+        "PyBullet, and its Table 2 averages every run). We take contact rather than pass as "
+        "the headline because a drone that meets an obstacle in a physics engine is stopped "
+        "by it, not carried through; pass (from the readings sweep) is beside it. Per-run D "
+        "and CS are averaged over the flight up to arrival (or the time limit); mean ± std "
+        "over runs, 95 % CI Student t. Successful-only figures (arrived, no collision within "
+        "0.30 m) and the known map (perfect perception, contact) are given for reference.",
+        "",
+        f"| Exp. | method | metric | paper (mean ± std, n) | **{rep}, all runs** (95 % CI) n "
+        f"| {rep}, successful runs, n | {pas}, all runs, n | {known}, all runs, n |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for exp in ("exp1", "exp2"):
-        rows = read_rows(results / STUDY_DIR[exp])
-        if not rows:
-            lines.append(f"| {exp[-1]} | — | — | — | not run | | | |")
+        rep = cell(data, exp, "reported")
+        pas = cell(data, exp, "collision_response-pass")
+        known = cell(data, exp, "known")
+        if rep is None:
+            lines.append(f"| {exp[-1]} | — | — | — | not run yet | | | |")
             continue
-        for ctrl, mine in by_controller(rows).items():
-            succ = lambda r: r["success"]  # noqa: E731
+        for ctrl in (c for c in rep if not c.startswith("_")):
             for metric in ("D", "CS", "AV"):
-                s = stat_over(mine, metric, succ)
-                stats[(exp, ctrl, metric)] = s
                 paper = PAPER_TABLE2.get((exp, ctrl), {}).get(metric)
                 ptxt = f"{paper[0]:.2f} ± {paper[1]:.2f} ({PAPER_RUNS[exp]})" if paper else "—"
-                note = NOTES.get((exp, ctrl, metric), auto_note(s, paper))
+                a = rep[ctrl]["all_runs"][metric]
+                others = []
+                for c in (pas, known):
+                    s = c.get(ctrl) if c else None
+                    others.append(
+                        f"{fmt_stat(s['all_runs'][metric])}, {s['all_runs'][metric]['n']}"
+                        if s and s.get("n_runs") else "not run"
+                    )  # fmt: skip
                 lines.append(
-                    f"| {exp[-1]} | {LABEL.get(ctrl, ctrl)} | {metric} | {ptxt} | {fmt_stat(s)} "
-                    f"| {fmt_ci(s)} | {s['n']} | {note} |"
+                    f"| {exp[-1]} | {LABEL.get(ctrl, ctrl)} | {metric} | {ptxt} "
+                    f"| **{fmt_stat(a)}** {fmt_ci(a)} {a['n']} "
+                    f"| {fmt_stat(rep[ctrl][metric])}, {rep[ctrl][metric]['n']} "
+                    f"| {others[0]} | {others[1]} |"
                 )
-            n, k = len(mine), sum(r["success"] for r in mine)
-            fc = failure_causes(mine)
-            stats[(exp, ctrl, "success")] = k / n
+            cells = []
+            for c in (rep, pas, known):
+                s = c.get(ctrl) if c else None
+                cells.append(_outcome(s) if s and s.get("n_runs") else "not run")
             lines.append(
-                f"| {exp[-1]} | {LABEL.get(ctrl, ctrl)} | success | — | {k}/{n} = {pct(k / n)} "
-                f"| {rate_ci(k, n)} | {n} | failures: {fc['obstacle']} obstacle collisions, "
-                f"{fc['interagent_only']} inter-agent collisions, {fc['timeout']} time-outs"
-                f"{'; ' + NOTES[(exp, ctrl, 'success')] if (exp, ctrl, 'success') in NOTES else ''}"
-                " |"
+                f"| {exp[-1]} | {LABEL.get(ctrl, ctrl)} | outcome | — | {cells[0]} | "
+                f"| {cells[1]} | {cells[2]} |"
             )
     lines.append("")
     for exp in ("exp1", "exp2"):
-        fig = copy_figure(results / STUDY_DIR[exp] / "figure.png", figdir, f"{exp}.png")
-        if fig:
-            lines += [f"![{exp}: run 0 of each method]({fig})", ""]
-    return stats
+        if (data.parent / f"{exp}.png").exists():
+            lines += [f"![{exp}: run 0 of each method, reported setting](results/{exp}.png)", ""]
 
 
-def auto_note(s: dict, paper) -> str:
-    if paper is None or s["mean"] is None:
-        return ""
-    lo, hi = s["ci95"]
-    inside = lo <= paper[0] <= hi
-    diff = s["mean"] - paper[0]
-    return "paper's mean inside our CI" if inside else f"ours {diff:+.2f} vs the paper (outside CI)"
+def _outcome(s: dict) -> str:
+    n = s["n_runs"]
+    return (
+        f"success {rate_text(s['success_rate'], n)}; runs with an obstacle collision "
+        f"{pct(s['obstacle_collision_rate'])}, inter-agent {pct(s['interagent_collision_rate'])}"
+        f"; arrived {pct(s.get('arrival_rate'))}"
+    )
 
 
-def sensitivity_section(results: Path, lines: list[str]) -> dict:
-    """Exp. 1/2 with the second reading of the Baseline (eq. 5 along p̂(i-w2)), if run."""
-    found = [(e, results / f"{e}-eq5") for e in ("exp1", "exp2")]
-    found = [(e, d) for e, d in found if d.exists()]
-    stats = {}
-    if not found:
-        return stats
-    lines += [
-        "### The shipped Baseline: eq. 5 along p̂(i−w2) (`baseline_eq5 = true`, the default)",
-        "",
-        "Same scenarios and seeds, Baseline/McGuire with `--set baseline_eq5=true` (eq. 5 kept "
-        "with the only obstacle direction left once w3/w4 are removed, as ablation mode 2 "
-        "does); this is the default reading. GO-Flock's rows above are unchanged by this "
-        "setting.",
-        "",
-        "| Exp. | method | success (95 % CI) | D | CS (95 % CI) | AV (95 % CI) | n | note |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for exp, d in found:
-        sub = next((p for p in sorted(d.iterdir()) if (p / "runs.csv").exists()), None)
-        if sub is None:
-            continue
-        for ctrl, mine in by_controller(read_rows(sub)).items():
-            k, n = sum(r["success"] for r in mine), len(mine)
-            st = {m: stat_over(mine, m, lambda r: r["success"]) for m in ("D", "CS", "AV")}
-            for m, v in st.items():
-                stats[(exp, ctrl, m)] = v
-            fc = failure_causes(mine)
-            note = NOTES.get((f"{exp}-eq5", ctrl), "")
-            lines.append(
-                f"| {exp[-1]} | {LABEL.get(ctrl, ctrl)}, eq. 5 on p̂(i−w2) | {k}/{n} "
-                f"({pct(k / n)}, {rate_ci(k, n)}) | {fmt_stat(st['D'])} "
-                f"| {fmt_stat(st['CS'])} {fmt_ci(st['CS'])} | {fmt_stat(st['AV'])} "
-                f"{fmt_ci(st['AV'])} | {st['D']['n']} | failures: {fc['obstacle']} obstacle, "
-                f"{fc['interagent_only']} inter-agent, {fc['timeout']} time-outs. {note} |"
-            )
-    lines.append("")
-    return stats
+AV_NOTE = (
+    "**Reading the paper's AV = 3.20 m/s for GO-Flock in Exp. 2.** AV is the centroid's "
+    "displacement over the flight time, and every command is limited to φmax = 2 m/s, so AV "
+    "cannot exceed 2 m/s (√3·2 only with the per-axis reading of eq. 1, and then not along "
+    "a straight line); 3.20 cannot be matched as printed. We read it as a misprint and test "
+    "only what the text claims about it, GO-Flock's AV above Baseline's."
+)
 
 
-def ablation_section(results: Path, figdir: Path, lines: list[str]) -> dict:
-    rows = read_rows(results / STUDY_DIR["ablation"])
+def ablation_section(data: Path, lines: list[str]) -> None:
     lines += ["## Ablation (single pillar, 6 drones, τ = 2 m, |N| = 3)", ""]
-    if not rows:
+    reported = f"{setting(data, 'reported', 'depth + contact')} (reported)"
+    known = setting(data, "known", "known + contact")
+    rows = [
+        (reported, cell(data, "ablation", "reported")),
+        (known, cell(data, "ablation", "known")),
+    ]
+    if all(c is None for _, c in rows):
         lines += ["Not run yet.", ""]
-        return {}
+        return
     lines += [
-        "A collision does not end these flights (`stop_on_collision = false`), so obstacle and "
-        "inter-agent collisions are both counted over the whole flight; a run that collides "
-        "at all is a failure, exactly the runs that would have stopped at their first "
-        "collision. Paper: 20 runs per mode; modes 1 and 2 'consistently failed', mode 3 "
+        "Flights go on after a collision (contact), so obstacle and inter-agent collisions are "
+        "both counted over the whole flight; a run that collides at all, or never arrives, is "
+        "a failure. Paper: 20 runs per mode; modes 1 and 2 'consistently failed', mode 3 "
         "succeeded with no inter-agent collision.",
         "",
-        "| mode | runs | any collision | obstacle collision | inter-agent collision | success "
-        "(95 % CI) | min obstacle distance (m) | note |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    stats = {}
-    for ctrl, mine in by_controller(rows).items():
-        n = len(mine)
-        c = sum(r["collision"] for r in mine)
-        o = sum(r["obstacle_collision"] for r in mine)
-        i = sum(r["interagent_collision"] for r in mine)
-        k = sum(r["success"] for r in mine)
-        mo = stat_over(mine, "min_obstacle", lambda r: True)
-        stats[ctrl] = {"n": n, "collision": c / n, "interagent": i / n, "success": k / n}
-        lines.append(
-            f"| {LABEL.get(ctrl, ctrl)} | {n} | {c} ({pct(c / n)}) | {o} ({pct(o / n)}) "
-            f"| {i} ({pct(i / n)}) | {k} ({pct(k / n)}, {rate_ci(k, n)}) | {fmt_stat(mo)} "
-            f"| {NOTES.get(('ablation', ctrl), '')} |"
-        )
-    lines.append("")
-    fig = copy_figure(results / STUDY_DIR["ablation"] / "figure.png", figdir, "ablation.png")
-    if fig:
-        lines += [f"![ablation: run 0 of each mode]({fig})", ""]
-    return stats
-
-
-def forest_section(results: Path, figdir: Path, lines: list[str]) -> dict:
-    lines += ["## Forest (two layouts, 9 drones, GO-Flock)", ""]
-    record = sweep_record(results, "forest")
-    stats = {}
-    cells = []
-    for key, speed in (("phi1", 1.0), ("phi2", 2.0)):
-        rows = read_rows(results / "forest" / key)
-        for layout in (0, 1):
-            cells.append((speed, layout, [r for r in rows if r["run"] % 2 == layout]))
-    if not any(c[2] for c in cells):
-        lines += ["Not run yet.", ""]
-        return {}
-    perception = "?"
-    study_json = results / "forest" / "phi1" / "study.json"
-    if study_json.exists():
-        perception = json.loads(study_json.read_text())["config"]["perception"]
-    lines += [
-        f"Perception: `{perception}`. A collision (obstacle or drone within 0.30 m) ends the "
-        "run. Minimum distances: mean ± std over successful runs of each run's minimum. "
-        "Paper: 30 runs per layout, ≈ 90 % success at both speeds, failures from mapping "
-        "error and gaps under 2 m, minimum distances 0.9-1.1 m.",
-        "",
-        "| φmax (m/s) | layout | runs | success (95 % CI) | obstacle collisions | inter-agent "
-        "collisions | time-outs | min inter-agent (m) | min agent-obstacle (m) |",
+        "| perception | mode | runs | success (95 % CI) | obstacle collision | inter-agent "
+        "collision | time-out | min agent-obstacle (m) | min inter-agent (m) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for speed, layout, rows in cells:
-        if not rows:
+    for label, c in rows:
+        if c is None:
+            lines.append(f"| {label} | — | not run yet | | | | | | |")
             continue
-        n, k = len(rows), sum(r["success"] for r in rows)
-        fc = failure_causes(rows)
-        mi = stat_over(rows, "min_interagent", lambda r: r["success"])
-        mo = stat_over(rows, "min_obstacle", lambda r: r["success"])
-        stats[(speed, layout)] = k / n
-        lines.append(
-            f"| {speed:.0f} | {layout} | {n} | {k} ({pct(k / n)}, {rate_ci(k, n)}) "
-            f"| {fc['obstacle']} | {fc['interagent_only']} | {fc['timeout']} | {fmt_stat(mi)} "
-            f"| {fmt_stat(mo)} |"
-        )
-    for speed in (1.0, 2.0):
-        rows = [r for s, _, rs in cells if s == speed for r in rs]
-        if rows:
-            stats[(speed, "all")] = sum(r["success"] for r in rows) / len(rows)
+        for ctrl in (k for k in c if not k.startswith("_")):
+            s = c[ctrl]
+            if not s.get("n_runs"):
+                continue
+            lines.append(
+                f"| {label} | {LABEL.get(ctrl, ctrl)} | {s['n_runs']} "
+                f"| {rate_text(s['success_rate'], s['n_runs'])} "
+                f"| {pct(s['obstacle_collision_rate'])} | {pct(s['interagent_collision_rate'])} "
+                f"| {pct(s.get('timeout_rate'))} | {fmt_stat(s['min_obstacle'])} "
+                f"| {fmt_stat(s['min_interagent'])} |"
+            )
     lines.append("")
-    if NOTES.get(("forest",)):
-        lines += [NOTES[("forest",)], ""]
-    fig = copy_figure(results / "forest" / "phi2" / "figure.png", figdir, "forest.png")
-    if fig:
-        lines += [f"![forest, φmax = 2 m/s: run 0]({fig})", ""]
-    del record
-    return stats
+    if (data.parent / "ablation.png").exists():
+        lines += ["![ablation: run 0 of each mode, reported setting](results/ablation.png)", ""]
 
 
-def ci_apart(a: dict, b: dict) -> bool:
-    if a["mean"] is None or b["mean"] is None:
-        return False
-    return a["ci95"][1] < b["ci95"][0] or b["ci95"][1] < a["ci95"][0]
-
-
-def claims_section(t2: dict, sens: dict, abl: dict, forest: dict, lines: list[str]) -> None:
-    def verdict(ok):
-        return "**reproduced**" if ok else "**not reproduced**"
-
-    lines += ["## What the issue asks to show, as measured", ""]
-    readings = [("Baseline with eq. 5 dropped, `baseline_eq5=false`", t2)]
-    if sens:
-        readings.append(("Baseline as shipped, eq. 5 along p̂(i−w2)", {**t2, **sens}))
-    for reading, table in readings:
-        get = lambda exp, ctrl, m, table=table: table.get((exp, ctrl, m), {"mean": None})  # noqa: E731
-        b, g = ("exp2", "baseline"), ("exp2", "goflock")
-        if get(*g, "D")["mean"] is not None and get(*b, "D")["mean"] is not None:
-            d_ok = get(*g, "D")["mean"] < get(*b, "D")["mean"]
-            cs_ok = get(*g, "CS")["mean"] > get(*b, "CS")["mean"] and ci_apart(
-                get(*g, "CS"), get(*b, "CS")
-            )
-            av_ok = get(*g, "AV")["mean"] > get(*b, "AV")["mean"] and ci_apart(
-                get(*g, "AV"), get(*b, "AV")
-            )
+def forest_section(data: Path, lines: list[str]) -> dict:
+    lines += ["## Forest (two layouts, 9 drones, GO-Flock)", ""]
+    found = {}
+    for key, speed in (("phi1", 1.0), ("phi2", 2.0)):
+        path = data / "forest" / key / "layouts.json"
+        if path.exists():
+            found[speed] = (json.loads(path.read_text()), load(data, "forest", key))
+    if not found:
+        lines += ["Not re-run with this version yet.", ""]
+        return {}
+    cfg = next(iter(found.values()))[1]["_config"]
+    lines += [
+        f"Perception `{cfg['perception']}`; a collision (obstacle or drone within 0.30 m) ends "
+        "the run as a failure, the paper's definition. Minimum distances: mean ± std over "
+        "every run of each run's minimum. Paper: 30 runs per layout, ≈ 90 % success at both "
+        "speeds, minimum distances 0.9-1.1 m.",
+        "",
+        "| φmax (m/s) | layout | runs | success (95 % CI) | obstacle collision | inter-agent "
+        "collision | time-out | min inter-agent (m) | min agent-obstacle (m) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    out = {}
+    for speed, (layouts, whole) in found.items():
+        for layout, summary in layouts.items():
+            s = summary["goflock"]
+            if not s.get("n_runs"):
+                continue
             lines.append(
-                f"- Exp. 2 ({reading}), GO-Flock better than Baseline: D lower {verdict(d_ok)} "
-                f"({get(*g, 'D')['mean']:.2f} vs {get(*b, 'D')['mean']:.2f} m); CS higher with "
-                f"non-overlapping CIs {verdict(cs_ok)} ({get(*g, 'CS')['mean']:.2f} vs "
-                f"{get(*b, 'CS')['mean']:.2f}); AV higher with non-overlapping CIs "
-                f"{verdict(av_ok)} ({get(*g, 'AV')['mean']:.2f} vs {get(*b, 'AV')['mean']:.2f} "
-                "m/s)."
+                f"| {speed:.0f} | {layout} | {s['n_runs']} | "
+                f"{rate_text(s['success_rate'], s['n_runs'])} "
+                f"| {pct(s['obstacle_collision_rate'])} | {pct(s['interagent_collision_rate'])} "
+                f"| {pct(s.get('timeout_rate'))} | {fmt_stat(s['min_interagent'])} "
+                f"| {fmt_stat(s['min_obstacle'])} |"
             )
-        else:
-            lines.append(
-                f"- Exp. 2 ({reading}): not measurable over successful runs (a method has "
-                "none, or the sweep was not run); see the success rows."
-            )
-        m, g = ("exp1", "mcguire"), ("exp1", "goflock")
-        if get(*m, "CS")["mean"] is not None and get(*g, "CS")["mean"] is not None:
-            cs_ok = get(*g, "CS")["mean"] > get(*m, "CS")["mean"]
-            av_ok = get(*g, "AV")["mean"] >= get(*m, "AV")["mean"]
-            lines.append(
-                f"- Exp. 1 ({reading}), GO-Flock's CS higher than McGuire's {verdict(cs_ok)} "
-                f"({get(*g, 'CS')['mean']:.2f} vs {get(*m, 'CS')['mean']:.2f}); AV at least "
-                f"McGuire's {verdict(av_ok)} ({get(*g, 'AV')['mean']:.2f} vs "
-                f"{get(*m, 'AV')['mean']:.2f} m/s)."
-            )
-        else:
-            lines.append(
-                f"- Exp. 1 ({reading}): not measurable over successful runs (a method has "
-                "none, or the sweep was not run); see the success rows."
-            )
-    if abl:
-        ok12 = all(abl.get(c, {}).get("collision", 0) > 0.5 for c in ("ablation-1", "ablation-2"))
-        m3 = abl.get("ablation-3", {})
-        ok3 = m3.get("success", 0) >= 0.95 and m3.get("interagent", 1) == 0
-        lines.append(
-            f"- Ablation, modes 1 and 2 both collide in most runs {verdict(ok12)} "
-            f"({pct(abl.get('ablation-1', {}).get('collision'))}, "
-            f"{pct(abl.get('ablation-2', {}).get('collision'))}); mode 3 ≥ 95 % success with no "
-            f"inter-agent collision {verdict(ok3)} ({pct(m3.get('success'))} success, "
-            f"{pct(m3.get('interagent'))} inter-agent)."
-        )
+        out[speed] = whole["goflock"]
+    lines.append("")
+    if (data.parent / "forest.png").exists():
+        lines += ["![forest, φmax = 2 m/s: run 0](results/forest.png)", ""]
+    return out
+
+
+def setting(data: Path, variant: str, default: str) -> str:
+    """ "perception + collision response" as the variant's studies ran (the first found)."""
+    for exp in ("exp2", "exp1", "ablation"):
+        c = cell(data, exp, variant)
+        if c:
+            return _config_text(c["_config"]).replace(", ", " + ")
+    return default
+
+
+def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
+    lines += ["## The paper's claims, as measured", "", CLAIM_RULES, ""]
+    rep = setting(data, "reported", "depth + contact")
+    known = setting(data, "known", "known + contact")
+    lines += [
+        f"| claim | {rep}, all runs (headline) | {rep}, successful runs | {known}, all runs |",
+        "|---|---|---|---|",
+    ]
+    for _key, exp, text, test in CLAIMS:
+        cells = []
+        for variant, over in (("reported", "all"), ("reported", "success"), ("known", "all")):
+            c = cell(data, exp, variant)
+            ok, numbers = test(c, over) if c else (None, "")
+            cells.append(f"{verdict(ok)} {numbers}".strip())
+        lines.append(f"| {text} | " + " | ".join(cells) + " |")
     if forest:
-        ok = all(forest.get((s, "all"), 0) >= 0.85 for s in (1.0, 2.0))
-        measured = all((s, "all") in forest for s in (1.0, 2.0))
+        parts = [f"{pct(s['success_rate'])} at {v:.0f} m/s (n {s['n_runs']})"
+                 for v, s in forest.items()]  # fmt: skip
+        ok = len(forest) == 2 and all(s["success_rate"] >= 0.85 for s in forest.values())
         lines.append(
-            f"- Forest, success ≥ 85 % at both speeds "
-            f"{verdict(ok) if measured else '**not measured** (a speed was not run)'} "
-            f"({pct(forest.get((1.0, 'all')))} at 1 m/s, {pct(forest.get((2.0, 'all')))} "
-            "at 2 m/s)."
+            f"| Forest: ≈ 90 % success at both speeds (read: ≥ 85 %) | {verdict(ok)} "
+            f"{', '.join(parts)} | | |"
         )
     lines.append("")
 
 
-def commands_section(results: Path, lines: list[str]) -> None:
+def readings_section(data: Path, lines: list[str]) -> None:
+    from goflock_jax.sweeps.readings import READINGS
+
+    lines += [
+        "## Which readings the conclusions depend on (`readings` sweep)",
+        "",
+        "Each row changes one of the paper's unstated choices from the defaults (depth "
+        "perception, contact, eq. 5 gated on |p_{i−w2}| < σs over both sides, eq. 1's norm "
+        "clamp, β = 0.3 m, planar 3×3 start); every cell is the claim's verdict by the rules "
+        "above with its numbers (difference [95 % CI] over all runs), n the runs per "
+        "controller. `python -m goflock_jax.sweeps.readings --out DIR`.",
+        "",
+        "Columns: " + "; ".join(f"`{key}` {text}" for key, _, text, _ in CLAIMS) + ".",
+        "",
+        "| reading | n (exp2 / ablation / exp1) | "
+        + " | ".join(f"`{key}`" for key, _, _, _ in CLAIMS)
+        + " |",
+        "|---|---|" + "---|" * len(CLAIMS),
+    ]
+    any_found = False
+    for reading in READINGS:
+        cells, counts = [], []
+        for exp in ("exp2", "ablation", "exp1"):
+            c = cell(data, exp, reading)
+            counts.append(
+                str(min(s["n_runs"] for k, s in c.items() if not k.startswith("_"))) if c else "—"
+            )
+        for _key, exp, _text, test in CLAIMS:
+            c = cell(data, exp, reading)
+            ok, numbers = test(c, "all") if c else (None, "")
+            cells.append(f"{verdict(ok)} {numbers}".strip())
+        if any(n != "—" for n in counts):
+            any_found = True
+        lines.append(f"| {reading} | {' / '.join(counts)} | " + " | ".join(cells) + " |")
+    if not any_found:
+        lines.append("")
+        lines.append("(No readings cell has run yet.)")
+    lines.append("")
+
+
+def commands_section(data: Path, lines: list[str]) -> None:
     lines += [
         "## Regenerating everything",
         "",
         "Each sweep is one seeded, resumable command (`--resume` continues an interrupted one; "
         "`--runs N` changes the size, `--set FIELD=VALUE` any Params/Config field). Wall times "
-        "were measured on this machine (from each sweep's `sweep.json`, summed over resumed "
-        "sessions), with the CPU shared with other work:",
+        "from each sweep's `sweep.json` (summed over resumed sessions), measured on a 2-core "
+        "machine shared with other work:",
         "",
-        "| sweep | command | wall time | machine |",
-        "|---|---|---|---|",
+        "| sweep | command | finished studies | wall time | machine |",
+        "|---|---|---|---|---|",
     ]
-    names = ["exp1", "exp2", "ablation", "forest", "exp1-eq5", "exp2-eq5"]
-    for name in names:
-        rec = sweep_record(results, name)
+    for name in SWEEPS:
+        rec = sweep_record(data, name)
         if not rec:
-            if name in ("exp1", "exp2", "ablation", "forest"):
-                state = "partial (stopped)" if (results / name).exists() else "not run yet"
-                lines.append(
-                    f"| {name} | `python -m goflock_jax.sweeps.{name} --out "
-                    f"{results}/{name}` | {state} | |"
-                )
+            lines.append(f"| {name} | `python -m goflock_jax.sweeps.{name} --out ...` "
+                         "| not run with this version | | |")  # fmt: skip
             continue
         mach = rec.get("machine", {})
+        done = rec.get("finished", rec.get("studies", []))
         lines.append(
-            f"| {name} | `{rec['command']}` | {rec['wall_s_total'] / 60:.1f} min | "
-            f"{mach.get('cpu_count')} CPU cores, {mach.get('backend')}, jax {mach.get('jax')} |"
+            f"| {name} | `{rec['command']}` | {len(done)} of {len(rec['studies'])} "
+            f"| {rec['wall_s_total'] / 60:.1f} min | {mach.get('cpu_count')} CPU cores, "
+            f"{mach.get('backend')}, jax {mach.get('jax')} |"
         )
     lines += [
         "",
-        f"Then `python -m goflock_jax.sweeps.report --results {results} --out docs/results.md`.",
+        "Then `python -m goflock_jax.sweeps.report --results RESULTS` collects the summaries "
+        "into docs/results/data/ and rewrites this page (`--data` alone rebuilds it from the "
+        "committed summaries).",
         "",
     ]
 
 
-AV_NOTE = (
-    "**Reading the paper's AV = 3.20 m/s for GO-Flock in Exp. 2.** AV is the centroid's "
-    "displacement over the flight time, and every command is clamped to φmax = 2 m/s, so AV "
-    "cannot exceed 2 m/s (a straight flight at the limit gives at most 2); 3.20 cannot be "
-    "matched as printed. We read it as a misprint of a value below φmax (the paper's Exp. 1 "
-    "gives 1.25 at the same φmax) and test only what the text claims about it, GO-Flock's AV "
-    "above Baseline's; our own value is in the table."
-)
-
-
-def build(results: Path, out: Path) -> str:
-    figdir = out.parent / "results"
+def build(data: Path) -> str:
     lines = [
         "# Results: the paper's experiments, reproduced at scale",
         "",
-        "Generated by `python -m goflock_jax.sweeps.report` from the sweep outputs in "
-        f"`{results}/`; do not edit by hand (explanations live in `goflock_jax/sweeps/"
-        "report.py`, `NOTES`). Controllers: `goflock_jax/controllers.py` (Baseline, our "
-        "reconstruction of McGuire et al.'s siphoning, the ablation modes). Point-mass "
-        "dynamics, known-map perception unless stated, paper gains (φn = 6, φg = 6, φo = 12, "
-        "τ = 3, σs = 1.5, |N| = 3, δ = 0.5, φmax = 2), 30 Hz navigation, 5 Hz perception, "
-        "90 s time limit.",
+        "Generated by `python -m goflock_jax.sweeps.report` from the summary files in "
+        "`docs/results/data/`; do not edit by hand (explanations live in `goflock_jax/sweeps/"
+        "report.py`, `NOTES`). Controllers: `goflock_jax/controllers.py`. Point-mass "
+        "dynamics, paper gains (φn = 6, φg = 6, φo = 12, τ = 3, σs = 1.5, β = 0.3, |N| = 3, "
+        "δ = 0.5, φmax = 2), 30 Hz navigation, 5 Hz perception, 90 s time limit; eq. 5 gated "
+        "on the agent's distance to its nearest obstacle, |p_{i−w2}| < σs (the text's "
+        "reading); Experiment 2's pillars placed at random (docs/results/pillars_gaps.md). "
+        "Worlds of study seed 1 (`SeedSequence([1, run])`); the McGuire siphon gain was tuned "
+        "on seed 0 (controllers.py), so no evaluated world was seen while tuning.",
         "",
     ]
-    commands_section(results, lines)
-    t2 = table2_section(results, figdir, lines)
+    if NOTES.get("status"):
+        lines += [NOTES["status"], ""]
+    runs_section(data, lines)
+    claims_section(data, forest_section(data, []), lines)
+    table2_section(data, lines)
     lines += [AV_NOTE, ""]
-    sens = sensitivity_section(results, lines)
-    abl = ablation_section(results, figdir, lines)
-    forest = forest_section(results, figdir, lines)
-    claims_section(t2, sens, abl, forest, lines)
-    if NOTES.get(("discussion",)):
-        lines += ["## Where and why we differ", "", NOTES[("discussion",)], ""]
+    ablation_section(data, lines)
+    readings_section(data, lines)
+    forest_section(data, lines)
+    if NOTES.get("discussion"):
+        lines += ["## Where and why we differ", "", NOTES["discussion"], ""]
+    commands_section(data, lines)
     return "\n".join(lines).rstrip() + "\n"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--results", default="results", help="folder holding the sweeps' outputs")
+    p.add_argument("--results", default=None, help="collect the sweep outputs from here first")
+    p.add_argument("--data", default="docs/results/data", help="the committed summaries")
     p.add_argument("--out", default="docs/results.md")
     args = p.parse_args(argv)
-    out = Path(args.out)
+    data, out = Path(args.data), Path(args.out)
+    if args.results:
+        found = collect(Path(args.results), data, data.parent)
+        print(f"collected {len(found)} studies into {data}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(build(Path(args.results), out))
+    out.write_text(build(data))
     print(f"wrote {out}")
     return 0
 

@@ -146,6 +146,9 @@ def test_summary_all_runs_against_numpy_scipy():
         assert got["ci95"] == pytest.approx([lo, hi])
         assert s[name]["n"] == success.sum()
         assert s[name]["mean"] == pytest.approx(x[success].mean())
-    assert s["arrival_rate"] == 1.0
+    assert s["arrival_rate"] == 1.0 and s["timeout_rate"] == 0.0
+    late = dict(cols, arrived=np.arange(n) < 3)
+    want = np.mean(~late["arrived"] & ~late["collision"])
+    assert metrics.summarise(late)["timeout_rate"] == pytest.approx(want)
     empty = metrics.summarise({})
     assert empty["all_runs"]["D"] == {"mean": None, "std": None, "ci95": [None, None], "n": 0}

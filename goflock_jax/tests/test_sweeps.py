@@ -3,9 +3,12 @@
 import csv
 import dataclasses
 import json
+import shutil
 
+import numpy as np
 import pytest
 
+from goflock_jax import metrics
 from goflock_jax.params import Config, params_to_dict
 from goflock_jax.sweeps import ablation, common, exp1, exp2, forest, readings, report
 
@@ -114,20 +117,23 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-TINY = ["--runs", "2", "--set", "t_max=2", "--quiet"]
+TINY = ["--runs", "2", "--set", "t_max=2", "--quiet", "--perception", "known"]
+if not COLLISION:
+    TINY += ["--collision", "pass"]
 
 
 def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
     out = tmp_path / "ablation"
     argv = ["--out", str(out), "--controllers", "ablation-3", *TINY]
     ablation.main(argv)
-    study = out / "pillar"
+    study = out / "pillar-known"
     for name in ("runs.csv", "summary.json", "figure.png", "study.json"):
         assert (study / name).exists(), name
     rows = _rows(study / "runs.csv")
     assert [r["run"] for r in rows] == ["0", "1"]
     record = json.loads((out / "sweep.json").read_text())
-    assert record["wall_s"]["pillar"] > 0 and record["machine"]["cpu_count"] >= 1
+    assert record["wall_s"]["pillar-known"] > 0 and record["machine"]["cpu_count"] >= 1
+    assert record["finished"] == ["pillar-known"]
     # Interrupted after the first run: --resume runs only the missing one, same result.
     with (study / "runs.csv").open() as f:
         lines = f.readlines()
@@ -136,24 +142,60 @@ def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
     again = _rows(study / "runs.csv")
     assert again == rows
     assert (
-        json.loads((out / "sweep.json").read_text())["wall_s"]["pillar"]
-        > record["wall_s"]["pillar"]
+        json.loads((out / "sweep.json").read_text())["wall_s"]["pillar-known"]
+        > record["wall_s"]["pillar-known"]
     )  # summed over sessions
-    # The results page regenerates from these outputs.
+    # The results page: collected into small files, then built from them alone.
+    data = tmp_path / "docs" / "results" / "data"
     page = tmp_path / "docs" / "results.md"
-    assert report.main(["--results", str(tmp_path), "--out", str(page)]) == 0
+    assert report.main(["--results", str(tmp_path), "--data", str(data), "--out", str(page)]) == 0
+    summary = json.loads((data / "ablation" / "pillar-known" / "summary.json").read_text())
+    assert summary["ablation-3"]["n_runs"] == 2 and "all_runs" in summary["ablation-3"]
+    assert not (data / "ablation" / "pillar-known" / "runs.csv").exists()  # no raw runs
     text = page.read_text()
-    assert "w3/w4 only" in text and "3.20" in text and "not run yet" in text
-    assert (tmp_path / "docs" / "results" / "ablation.png").exists()
+    assert "w3/w4 only" in text and "3.20" in text and "not run" in text
+    assert "| ablation | pillar-known |" in text and "ablation-3 2" in text
+    shutil.rmtree(tmp_path / "ablation")  # rebuilt from the committed summaries alone
+    assert report.main(["--data", str(data), "--out", str(page)]) == 0
+    assert page.read_text() == text
+
+
+def test_report_statistics_against_scipy():
+    """The claims' Welch CI of a difference equals SciPy's; Wilson's interval by hand."""
+    from scipy import stats
+
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(2.6, 0.4, 40), rng.normal(3.1, 0.6, 25)
+    sa, sb = metrics.mean_std_ci(a), metrics.mean_std_ci(b)
+    diff, lo, hi = report.welch(sa, sb)
+    ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert diff == pytest.approx(a.mean() - b.mean())
+    assert (lo, hi) == pytest.approx((ci.low, ci.high))
+    # Wilson interval of 7/10: (p + z²/2n ± z √(p(1-p)/n + z²/4n²)) / (1 + z²/n)
+    z, p, n = 1.96, 0.7, 10
+    mid, half = (p + z * z / 20) / (1 + z * z / n), z * np.sqrt(p * 0.3 / n + z * z / 400)
+    assert report.wilson(7, 10) == pytest.approx((mid - half / (1 + z * z / n),
+                                                  mid + half / (1 + z * z / n)))  # fmt: skip
+    # A claim on a hand-made cell: GO-Flock's D lower than Baseline's, CI below 0.
+    cell = {"goflock": {"n_runs": 40, "all_runs": {"D": sa}},
+            "baseline": {"n_runs": 25, "all_runs": {"D": sb}}}  # fmt: skip
+    ok, text = dict((k, t) for k, _, _, t in report.CLAIMS)["exp2-D"](cell, "all")
+    assert ok is (hi < 0) and f"{diff:+.2f}" in text
 
 
 @pytest.mark.slow
-def test_exp1_exp2_and_forest_tiny(tmp_path):
+def test_exp1_exp2_readings_and_forest_tiny(tmp_path):
     summaries = exp1.main(["--out", str(tmp_path / "exp1"), *TINY])
-    assert summaries["wall"]["mcguire"]["n_runs"] == 2
-    assert len(_rows(tmp_path / "exp1" / "wall" / "runs.csv")) == 4
+    assert summaries["wall-known"]["mcguire"]["n_runs"] == 2
+    assert len(_rows(tmp_path / "exp1" / "wall-known" / "runs.csv")) == 4
     exp2.main(["--out", str(tmp_path / "exp2"), *TINY])
-    assert len(_rows(tmp_path / "exp2" / "pillars" / "runs.csv")) == 4
-    forest.main(["--out", str(tmp_path / "forest"), "--perception", "known", *TINY])
+    assert len(_rows(tmp_path / "exp2" / "pillars-known" / "runs.csv")) == 4
+    forest.main(["--out", str(tmp_path / "forest"), "--perception", "known", *TINY[:5]])
     for key in ("phi1", "phi2"):
         assert len(_rows(tmp_path / "forest" / key / "runs.csv")) == 4
+    if COLLISION:
+        argv = ["--out", str(tmp_path / "readings"), *TINY[:5], "--experiments", "ablation",
+                "--readings", "perception-known,collision_response-pass"]  # fmt: skip
+        readings.main(argv)
+        for reading in ("perception-known", "collision_response-pass"):
+            assert len(_rows(tmp_path / "readings" / reading / "ablation" / "runs.csv")) == 6
