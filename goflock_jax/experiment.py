@@ -188,8 +188,10 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     runs_csv, study_json = mine / "runs.csv", out / "study.json"
     description = study.describe()
     if resume and study_json.exists():
+        # Run r is the same whatever the total, so a resumed study may ask for more runs.
         previous = json.loads(study_json.read_text())
-        if previous != json.loads(json.dumps(description)):
+        same = {k: v for k, v in json.loads(json.dumps(description)).items() if k != "runs"}
+        if {k: v for k, v in previous.items() if k != "runs"} != same:
             raise ValueError(f"--resume: {study_json} describes a different study; use a new --out")
     elif runs_csv.exists() and not resume:
         runs_csv.unlink()

@@ -10,14 +10,19 @@ planar start, collision_response = contact, depth perception (common.REPORTED_*)
 readings (`READINGS`), in the order they run:
 
     default                      the defaults
+    collision_response-pass      the flight goes on, drones pass through obstacles
     eq5_gate-either              eq. 5 while min(|p_{w4-w3}|, |p_{i-w2}|) < σs
     eq5_sides-obstacle-ward      eq. 5 removes only the part of v_ij toward the obstacle
+    collision_response-stop      a collision ends the flight
     eq1_scaling-axis             eq. 1's per-axis clip instead of the norm clamp
     beta-0.1, beta-0.6           eq. 2's dead band β
     start_formation-cluster3d    a 3D start cluster (world.bcc_offsets)
-    collision_response-stop      a collision ends the flight
-    collision_response-pass      the flight goes on, drones pass through obstacles
     perception-known             the known map
+
+``default`` and ``perception-known`` are exactly the main sweeps' depth and known-map studies
+(same seed, same settings; `SAME_AS_MAIN`): after those ran, skip them with ``--readings`` and
+the report reads the main sweeps' cells instead. ``--resume --runs N`` extends a finished
+sweep to N runs per cell (run r does not depend on the total).
 
 Experiments run in the order exp2, ablation, exp1 within each reading; every study is seeded
 as the main sweeps (study seed 1), so a reading differs from the default only by its change.
@@ -36,16 +41,19 @@ EXPERIMENT_ORDER = ("exp2", "ablation", "exp1")
 # nothing but the name, so --resume finds the same studies)
 READINGS = {
     "default": {},
+    "collision_response-pass": {"collision": "pass"},
     "eq5_gate-either": {"config": {"eq5_gate": "either"}},
     "eq5_sides-obstacle-ward": {"config": {"eq5_sides": "obstacle-ward"}},
+    "collision_response-stop": {"collision": "stop"},
     "eq1_scaling-axis": {"config": {"eq1_scaling": "axis"}},
     "beta-0.1": {"params": {"beta": 0.1}},
     "beta-0.6": {"params": {"beta": 0.6}},
     "start_formation-cluster3d": {"config": {"start_formation": "cluster3d"}},
-    "collision_response-stop": {"collision": "stop"},
-    "collision_response-pass": {"collision": "pass"},
     "perception-known": {"config": {"perception": common.REFERENCE_PERCEPTION}},
 }
+# Readings whose studies are exactly the main sweeps' (exp1/exp2/ablation, same seed and
+# config): the report reads those when the readings sweep did not run them.
+SAME_AS_MAIN = {"default": "reported", "perception-known": "known"}
 
 
 def _choose(text: str | None, allowed, flag: str) -> list[str]:

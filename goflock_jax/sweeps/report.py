@@ -24,6 +24,7 @@ from scipy import stats
 
 from goflock_jax import metrics
 from goflock_jax.experiment import read_runs
+from goflock_jax.sweeps.readings import READINGS, SAME_AS_MAIN
 
 SWEEPS = ("exp1", "exp2", "ablation", "forest", "readings")
 # The paper's Table 2 (mean ± std over 20 / 30 runs).
@@ -139,7 +140,10 @@ def cell(data: Path, experiment: str, variant: str) -> dict | None:
         return load(data, experiment, f"{SCENARIO[experiment]}-{REPORTED}")
     if variant == "known":
         return load(data, experiment, f"{SCENARIO[experiment]}-{REFERENCE}")
-    return load(data, "readings", f"{variant}/{experiment}")
+    found = load(data, "readings", f"{variant}/{experiment}")
+    if found is None and variant in SAME_AS_MAIN:  # the same studies as the main sweeps'
+        return cell(data, experiment, SAME_AS_MAIN[variant])
+    return found
 
 
 # --------------------------------------------------------------------------------------------
@@ -511,8 +515,6 @@ def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
 
 
 def readings_section(data: Path, lines: list[str]) -> None:
-    from goflock_jax.sweeps.readings import READINGS
-
     lines += [
         "## Which readings the conclusions depend on (`readings` sweep)",
         "",
@@ -520,7 +522,9 @@ def readings_section(data: Path, lines: list[str]) -> None:
         "perception, contact, eq. 5 gated on |p_{i−w2}| < σs over both sides, eq. 1's norm "
         "clamp, β = 0.3 m, planar 3×3 start); every cell is the claim's verdict by the rules "
         "above with its numbers (difference [95 % CI] over all runs), n the runs per "
-        "controller. `python -m goflock_jax.sweeps.readings --out DIR`.",
+        "controller. `python -m goflock_jax.sweeps.readings --out DIR`. The default and "
+        "known-map rows are the main sweeps' studies where the readings sweep did not run them "
+        "(the same seeds and settings, so the same flights).",
         "",
         "Columns: " + "; ".join(f"`{key}` {text}" for key, _, text, _ in CLAIMS) + ".",
         "",

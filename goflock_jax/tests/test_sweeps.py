@@ -145,16 +145,21 @@ def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
         json.loads((out / "sweep.json").read_text())["wall_s"]["pillar-known"]
         > record["wall_s"]["pillar-known"]
     )  # summed over sessions
+    # --resume with more runs extends the study; the runs already there stay as they were.
+    argv3 = [a if a != "2" else "3" for a in argv]
+    ablation.main(argv3 + ["--resume"])
+    extended = _rows(study / "runs.csv")
+    assert [r["run"] for r in extended] == ["0", "1", "2"] and extended[:2] == rows
     # The results page: collected into small files, then built from them alone.
     data = tmp_path / "docs" / "results" / "data"
     page = tmp_path / "docs" / "results.md"
     assert report.main(["--results", str(tmp_path), "--data", str(data), "--out", str(page)]) == 0
     summary = json.loads((data / "ablation" / "pillar-known" / "summary.json").read_text())
-    assert summary["ablation-3"]["n_runs"] == 2 and "all_runs" in summary["ablation-3"]
+    assert summary["ablation-3"]["n_runs"] == 3 and "all_runs" in summary["ablation-3"]
     assert not (data / "ablation" / "pillar-known" / "runs.csv").exists()  # no raw runs
     text = page.read_text()
     assert "w3/w4 only" in text and "3.20" in text and "not run" in text
-    assert "| ablation | pillar-known |" in text and "ablation-3 2" in text
+    assert "| ablation | pillar-known |" in text and "ablation-3 3" in text
     shutil.rmtree(tmp_path / "ablation")  # rebuilt from the committed summaries alone
     assert report.main(["--data", str(data), "--out", str(page)]) == 0
     assert page.read_text() == text
