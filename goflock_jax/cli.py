@@ -14,6 +14,7 @@ from goflock_jax.params import (
     CONTROLLERS,
     DYNAMICS,
     PERCEPTIONS,
+    REMOVED_CONFIG_FIELDS,
     Config,
     coerce_config_value,
     config_field_names,
@@ -35,6 +36,8 @@ def _split_settings(items: dict) -> tuple[dict, dict]:
             params[name] = value
         elif name in cfg_fields:
             config[name] = coerce_config_value(name, value)
+        elif name in REMOVED_CONFIG_FIELDS:
+            raise ValueError(f"--set {name}: {REMOVED_CONFIG_FIELDS[name]}")
         else:
             raise ValueError(
                 f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; "
@@ -191,7 +194,7 @@ def tune_from_args(args):
     if steps is None:
         steps = tune_lib.TuneSettings.steps
     param_over, cfg_over = _split_settings(_parse_set(args.set))
-    for name in ("grid_shape", "t_max", "stop_on_collision", "smooth_temperature"):
+    for name in ("grid_shape", "t_max", "smooth_temperature"):
         if name in cfg_over:
             raise ValueError(f"--set {name}: set by tune itself (use --horizon/--temperature)")
     base = params_to_dict(load_params(args.params)) if args.params else {}

@@ -74,7 +74,7 @@ def _tracking_noise(cfg: Config, v_cmd: jax.Array, key: jax.Array) -> jax.Array:
     return v_cmd + cfg.vel_noise_std * jax.random.normal(key, v_cmd.shape, v_cmd.dtype)
 
 
-def make_dynamics(cfg: Config) -> Dynamics:
+def make_dynamics(cfg: Config, world=None) -> Dynamics:
     """The drone model named by ``cfg.dynamics``, stepping one navigation tick (1/nav_hz s).
 
     - ``point``: `point_mass_step`.

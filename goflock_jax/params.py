@@ -7,6 +7,7 @@ Every user-facing entry point validates here, before anything is compiled: a bad
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -24,6 +25,7 @@ CONTROLLERS = (
 )  # fmt: skip
 PERCEPTIONS = ("known", "depth")
 DYNAMICS = ("point", "quadrotor", "mjx")
+COLLISION_RESPONSES = ("stop", "pass", "contact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +43,12 @@ class Config:
     goal_radius         an agent has arrived within this distance of g (paper: 3 m)
     collision_radius    an obstacle or another drone's centre within this distance of a drone's
                         centre is a collision (paper: 0.30 m)
-    stop_on_collision   a collision ends the scenario's episode
+    collision_response  what a collision does, one of COLLISION_RESPONSES: stop (the episode
+                        ends at the first one) | pass (counted, the flight goes on, drones fly
+                        through obstacles) | contact (counted, the flight goes on, each drone
+                        is a sphere of drone_radius that cannot enter an obstacle and slides
+                        along its surface: goflock_jax.contact, MuJoCo contacts under mjx;
+                        a touch is a collision, so drone_radius < collision_radius)
     grid_cell           planner voxel edge (m)
     grid_shape          planner grid (X, Y, Z) cells; the known map covers the world's bounds
     wavefront_rounds    cap on wavefront sweep rounds (flagged when hit)
@@ -65,7 +72,9 @@ class Config:
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
     map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone
     drone_visibility    other drones in the image: invisible | visible | masked
-    drone_radius        sphere radius of a drone in the image (m)
+    drone_radius        a drone is a sphere of this radius (m): its image under depth
+                        perception, its body under collision_response = contact (0.15 m:
+                        two drones touch at the 0.30 m collision radius)
     heading             camera yaw rule: velocity (smoothed, toward w1 when slow) | goal
     heading_gain        fraction of the yaw error corrected per perception update, (0, 1]
     heading_min_speed   below this horizontal speed the camera turns toward w1 (m/s)
@@ -89,7 +98,7 @@ class Config:
     t_max: float = 90.0
     goal_radius: float = 3.0
     collision_radius: float = 0.30
-    stop_on_collision: bool = True
+    collision_response: str = "stop"
     grid_cell: float = 0.5
     grid_shape: tuple[int, int, int] = (112, 64, 12)
     wavefront_rounds: int = 24
@@ -131,6 +140,24 @@ class Config:
     @property
     def n_ticks(self) -> int:
         return int(math.ceil(self.t_max * self.nav_hz))
+
+
+# Removed Config fields → what replaces them (Config(...), dataclasses.replace and --set say so).
+REMOVED_CONFIG_FIELDS = {
+    "stop_on_collision": "Config.stop_on_collision was replaced by Config.collision_response, "
+    f"one of {list(COLLISION_RESPONSES)} (stop_on_collision = true is 'stop', false is 'pass')",
+}
+_generated_config_init = Config.__init__
+
+
+@functools.wraps(_generated_config_init)
+def _config_init(self, *args, **kwargs):
+    for name in REMOVED_CONFIG_FIELDS.keys() & kwargs.keys():
+        raise ValueError(REMOVED_CONFIG_FIELDS[name])
+    _generated_config_init(self, *args, **kwargs)
+
+
+Config.__init__ = _config_init
 
 
 # (field, lower, upper, lower_inclusive) for every gain; upper may be inf.
@@ -209,7 +236,7 @@ def load_params(path: str | Path) -> Params:
 SCENARIO_LOOPS = ("auto", "vmap", "map")
 _CONFIG_CHOICES = {
     "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,
-    "scenario_loop": SCENARIO_LOOPS,
+    "scenario_loop": SCENARIO_LOOPS, "collision_response": COLLISION_RESPONSES,
 }  # fmt: skip
 
 
@@ -277,6 +304,12 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
                              f"in {'[0' if lo_ok else '(0'}, inf)")  # fmt: skip
     if not (isinstance(cfg.heading_gain, int | float) and 0 < cfg.heading_gain <= 1):
         raise ValueError(f"Config.heading_gain = {cfg.heading_gain!r} must be in (0, 1]")
+    if cfg.collision_response == "contact" and not cfg.drone_radius < cfg.collision_radius:
+        raise ValueError(
+            f"Config.drone_radius = {cfg.drone_radius} must be below collision_radius = "
+            f"{cfg.collision_radius} under collision_response = 'contact' (allowed: (0, "
+            f"{cfg.collision_radius})): a drone touching an obstacle is then a collision"
+        )
     for name in ("recenter_margin", "inflate_max_cells"):
         value = getattr(cfg, name)
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):

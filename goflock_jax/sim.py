@@ -14,7 +14,10 @@ Both record the same `Trajectory`: after a scenario ends its state is frozen and
 False, so finished scenarios neither move nor distort the metrics.
 
 Episode end (per scenario): every agent within ``goal_radius`` of g, a collision (if
-``stop_on_collision``), or the time limit.
+``collision_response`` is "stop"), or the time limit. Under "contact" the point mass and the
+quadrotor twin are kept out of the obstacles by `contact.project` after every tick (MJX: by
+MuJoCo's contacts), and a touch counts as a collision like any obstacle within
+``collision_radius``.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import apf, perception
+from goflock_jax import apf, contact, perception
 from goflock_jax import world as world_lib
 from goflock_jax.apf import safe_norm
 from goflock_jax.dynamics import make_dynamics
@@ -42,6 +45,7 @@ class _Carry:
     min_obstacle: jax.Array  # f32[]
     perception: object  # the perception backend's state (see perception.BACKENDS)
     converged: jax.Array  # bool[]: every plan so far reached its fixed point
+    surface: object  # contact.Surface at body.pos under kinematic contact, else None
 
 
 @pytree_dataclass
@@ -79,19 +83,34 @@ def initial_perception(params: Params, cfg: Config, world: World, key: jax.Array
 STATIC_PERCEPTION_STATE = ("known",)
 
 
+def _kinematic_contact(cfg: Config) -> bool:
+    """Contact enforced by `contact.project` (MJX has MuJoCo's contacts instead)."""
+    return cfg.collision_response == "contact" and cfg.dynamics != "mjx"
+
+
+def _obstacle_clearance(cfg: Config, world: World, pos: jax.Array):
+    """(min_obstacle f32[], contact.Surface or None): one geometry pass at pos f32[M,3]."""
+    if not _kinematic_contact(cfg):
+        return min_obstacle_distance(world, pos), None
+    surf = contact.surface(world, pos)
+    return jnp.min(surf.sd), surf
+
+
 def _initial_carry(
     params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None
 ) -> _Carry:
     pos = world.starts.astype(jnp.float32)
     if perception_state is None:
         perception_state = initial_perception(params, cfg, world, key)
+    min_obstacle, surf = _obstacle_clearance(cfg, world, pos)
     return _Carry(
-        body=make_dynamics(cfg).init(pos),
+        body=make_dynamics(cfg, world).init(pos),
         done=jnp.array(False),
         min_interagent=min_pairwise_distance(pos),
-        min_obstacle=min_obstacle_distance(world, pos),
+        min_obstacle=min_obstacle,
         perception=perception_state,
         converged=jnp.array(True),
+        surface=surf,
     )
 
 
@@ -124,7 +143,7 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, ma
         )
     # The ticks carry no perception state: it is reattached once, after them.
     carry = replace(carry, perception=None, converged=converged)
-    dynamics = make_dynamics(cfg)
+    dynamics = make_dynamics(cfg, world)
 
     def tick(c: _Carry, t):
         k_pos, k_vel = jax.random.split(jax.random.fold_in(period_key, t))
@@ -133,13 +152,16 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, ma
             c.body.vel, percepts, world.goal, cfg=cfg,
         )  # fmt: skip
         body = dynamics.step(c.body, v_cmd, k_vel)
+        if _kinematic_contact(cfg):
+            pos, vel = contact.project(c.surface, body.pos, body.vel, cfg.drone_radius)
+            body = replace(body, pos=pos, vel=vel)
         pos = body.pos
         min_inter = min_pairwise_distance(pos)
-        min_obs = min_obstacle_distance(world, pos)
+        min_obs, surf = _obstacle_clearance(cfg, world, pos)
         collided = (min_inter < cfg.collision_radius) | (min_obs < cfg.collision_radius)
         arrived = jnp.all(safe_norm(pos - world.goal) < cfg.goal_radius)
-        ended = arrived | (collided & cfg.stop_on_collision)
-        stepped = _Carry(body, ended, min_inter, min_obs, c.perception, c.converged)
+        ended = arrived | (collided & (cfg.collision_response == "stop"))
+        stepped = _Carry(body, ended, min_inter, min_obs, c.perception, c.converged, surf)
         new = _freeze(c.done, c, stepped)
         record = _Record(
             pos=new.body.pos, vel=new.body.vel, active=~c.done, min_interagent=new.min_interagent,

@@ -23,9 +23,10 @@ is smooth in the gains when ``Config.smooth_temperature`` > 0 (apf.py: logistic 
 eq. 5 gate, softplus for max(·,0), soft-min for eq. 3 and the φmax clamp, soft neighbour
 weights). Percepts (w1..w4, goal visibility) are ``stop_gradient`` (DESIGN.md): the gradient
 treats the waypoints as given and follows the gains through APF and dynamics. While tuning,
-``stop_on_collision`` is off (a collision freezes the flock, a step the gradient cannot see)
-and the horizon is short (``TuneSettings.t_max``, 20 s: the flock is then mid-way through the
-pillars), so every scenario runs the same number of ticks.
+``collision_response`` is "pass" (or "contact" when set; never "stop": a collision would freeze
+the flock, a step the gradient cannot see) and the horizon is short (``TuneSettings.t_max``,
+20 s: the flock is then mid-way through the pillars), so every scenario runs the same number of
+ticks.
 
 Tuned gains and their reparametrisation (unconstrained z ∈ R^n → valid gains, both methods
 search in z): φn, φg, φo, τ, σs = exp(z) (positive; Adam's steps are relative changes);
@@ -308,7 +309,8 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
 
 
 def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
-    """The Config of tuning rollouts: scenario grid, horizon, no stop on collision, and the
+    """The Config of tuning rollouts: scenario grid, horizon, no stop on collision (pass unless
+    contact is set), and the
     smooth temperature for the gradient method (exact form for ES, or when exact=True)."""
     over = dict(s.config)
     cell = over.get("grid_cell", Config.grid_cell)
@@ -318,8 +320,13 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
         )
     if exact is None:
         exact = s.method != "grad"
+    if over.get("collision_response", "pass") == "stop":
+        raise ValueError(
+            "Config.collision_response = 'stop' cannot be tuned (a collision freezes the flock, "
+            "a step the gradient cannot see); allowed: ['pass', 'contact']"
+        )
     over.update(
-        t_max=float(s.t_max), stop_on_collision=False,
+        t_max=float(s.t_max), collision_response=over.get("collision_response", "pass"),
         smooth_temperature=0.0 if exact else float(s.temperature),
     )  # fmt: skip
     cfg = dataclasses.replace(Config(), **over)

@@ -727,6 +727,13 @@ def _primitives(world: World, p):
     return sd, jnp.concatenate([pb, pc, pe])
 
 
+def primitive_distances(world: World, p) -> tuple[jax.Array, jax.Array]:
+    """Per primitive (boxes, cylinders, ellipsoids, in that order): signed distance f32[K] from
+    ``p`` f32[3] (FAR where masked) and nearest surface point f32[K,3] (see
+    nearest_obstacle_point)."""
+    return _primitives(world, p)
+
+
 def signed_distance(world: World, p) -> jax.Array:
     """Signed distance f32[] from ``p`` f32[3] to the obstacles (negative inside; FAR if none)."""
     sd, _ = _primitives(world, p)

@@ -2,7 +2,7 @@
 infinitely tall square pillar of 2.5 m diagonal (world.pillar), 6 drones, τ = 2 m, |N| = 3,
 modes 1-3 (controllers ablation-1/2/3). Default 100 runs per mode.
 
-A collision does not end the episode here (``stop_on_collision = False``): the flight goes on
+A collision does not end the episode here (``collision_response = "pass"``): the flight goes on
 to the goal or the time limit, so obstacle and inter-agent collisions are both counted over
 the whole flight and reported separately. Whether a run collides at all does not depend on
 this choice (the flight up to its first collision is the same), so the collision rate is the
@@ -29,7 +29,7 @@ def studies(args) -> dict:
             n_agents=6,
             runs=args.runs,
             params={"tau": 2.0},
-            config={"n_neighbours": 3, "stop_on_collision": False},
+            config={"n_neighbours": 3, "collision_response": "pass"},
         )  # fmt: skip
     }
 

@@ -329,7 +329,7 @@ def ablation_section(results: Path, figdir: Path, lines: list[str]) -> dict:
         lines += ["Not run yet.", ""]
         return {}
     lines += [
-        "A collision does not end these flights (`stop_on_collision = false`), so obstacle and "
+        "A collision does not end these flights (`collision_response` = `pass`), so obstacle and "
         "inter-agent collisions are both counted over the whole flight; a run that collides "
         "at all is a failure, exactly the runs that would have stopped at their first "
         "collision. Paper: 20 runs per mode; modes 1 and 2 'consistently failed', mode 3 "

@@ -56,6 +56,8 @@ def test_run_writes_outputs_and_resumes(world_file, tmp_path, capsys):
         (["--set", "tau=-1"], "Params.tau"),
         (["--set", "n_neighbours=3"], "n_neighbours = 3 must be in [0, 2]"),
         (["--set", "bogus=1"], "unknown field 'bogus'"),
+        (["--set", "stop_on_collision=false"], "replaced by Config.collision_response"),
+        (["--set", "collision_response=bounce"], "allowed: ['stop', 'pass', 'contact']"),
         (["--controller", "nope"], "--controller 'nope'"),
         (["--speed", "0"], "Params.phi_max"),
         (["--set", "grid_shape=4,4,4"], "does not cover world"),

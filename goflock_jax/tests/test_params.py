@@ -69,7 +69,8 @@ def test_gains_file_round_trip(tmp_path):
 def test_coerce_config_value():
     assert coerce_config_value("t_max", "12") == 12.0
     assert coerce_config_value("path_steps", "40") == 40
-    assert coerce_config_value("stop_on_collision", "false") is False
+    assert coerce_config_value("collision_response", "contact") == "contact"
+    assert coerce_config_value("baseline_eq5", "false") is False
     assert coerce_config_value("grid_shape", "10,20,4") == (10, 20, 4)
     with pytest.raises(ValueError, match="Config.path_steps"):
         coerce_config_value("path_steps", "4.5")

@@ -27,7 +27,7 @@ def test_each_sweep_fixes_the_papers_settings(tmp_path):
     assert (sa.scenario, sa.n_agents, sa.cfg.n_neighbours, float(sa.params.tau)) == (
         "pillar", 6, 3, 2.0)  # fmt: skip
     assert sa.controllers == ("ablation-1", "ablation-2", "ablation-3")
-    assert sa.cfg.stop_on_collision is False and sa.runs == 100
+    assert sa.cfg.collision_response == "pass" and sa.runs == 100
     fs = forest.studies(args_of(forest, out + ["--perception", "known"], 100))
     assert [float(s.params.phi_max) for s in fs.values()] == [1.0, 2.0]
     assert all(s.runs == 200 and s.scenario == "forest" and s.n_agents == 9 for s in fs.values())

@@ -26,7 +26,7 @@ from goflock_jax.params import Config, load_params, make_params, validate_params
 # differences by ~30 % (the other six gains agreed within 0.2 %), see docs/tuning.md.
 CFG = Config(
     grid_cell=1.0, grid_shape=(24, 16, 6), path_steps=16, n_neighbours=2, perception_hz=1.0,
-    t_max=1.0, stop_on_collision=False, smooth_temperature=0.25, max_accel=1000.0,
+    t_max=1.0, collision_response="pass", smooth_temperature=0.25, max_accel=1000.0,
 )  # fmt: skip
 OBJ = tune.Objective(obstacle_margin=1.5, agent_margin=1.5)
 SPACE = tune.GainSpace(tune.TUNABLE)
@@ -152,6 +152,7 @@ BAD = [
     (["--out", "gains.txt"], "must end in .json"),
     (["--set", "phi_o=-1"], "Params.phi_o"),
     (["--set", "t_max=5"], "--set t_max: set by tune itself"),
+    (["--set", "collision_response=stop"], "'stop' cannot be tuned"),
     (["--agents", "3"], "n_neighbours = 3 must be in [0, 2]"),
     (["--horizon", "-1"], "--horizon -1.0"),
     (["--holdout-seed", "0"], "must differ from --seed"),

@@ -1,0 +1,215 @@
+"""Contact with obstacles (collision_response = "contact"): stop at the surface, slide along it.
+
+References: the point mass's closed-form first-order response, the walls' analytic positions,
+and world.np_signed_distance (NumPy, float64) for the clearance of whole flights.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from goflock_jax import contact, metrics, sim
+from goflock_jax import world as world_lib
+from goflock_jax.dynamics import point_mass_step
+from goflock_jax.params import Config, make_params, validate_config
+
+R = 0.15  # Config.drone_radius
+DT, T_V, A_MAX = 1.0 / 30.0, 0.3, 6.0  # the point mass's defaults
+BOUNDS = [[0.0, -10.0, 0.0], [10.0, 10.0, 6.0]]
+WALL = {"center": [5.0, 0.0, 3.0], "size": [1.0, 20.0, 20.0]}  # its face at x = 4.5
+
+
+def _world(**obstacles):
+    return world_lib.make_world(bounds=BOUNDS, starts=[[3.0, 0.0, 3.0]], goal=[9.0, 0.0, 3.0],
+                                **obstacles)  # fmt: skip
+
+
+@jax.jit
+def _fly(world, start, v_cmd, key):
+    """One point-mass drone under a constant command for 120 ticks, contact after each."""
+    del key
+    pos = start[None].astype(jnp.float32)
+
+    def tick(c, _):
+        pos, vel, surf = c
+        p, v = point_mass_step(pos, vel, v_cmd[None], DT, T_V, A_MAX)
+        p, v = contact.project(surf, p, v, R)
+        return (p, v, contact.surface(world, p)), (p[0], v[0])
+
+    c0 = (pos, jnp.zeros_like(pos), contact.surface(world, pos))
+    _, (pos, vel) = jax.lax.scan(tick, c0, None, length=120)
+    return pos, vel
+
+
+def fly(world, start, v_cmd):
+    pos, vel = _fly(world, jnp.asarray(start), jnp.asarray(v_cmd, jnp.float32), None)
+    return np.asarray(pos, np.float64), np.asarray(vel, np.float64)
+
+
+def free_response(v_cmd, ticks):
+    """Closed form of the unsaturated tick: v_k = v_cmd (1 - q^k), q = 1 - dt/T_v, and the
+    trapezoidal position x_k = dt Σ_{j<k} (v_j + v_{j+1}) / 2."""
+    k = np.arange(ticks + 1)[:, None]
+    v = np.asarray(v_cmd)[None] * (1.0 - (1.0 - DT / T_V) ** k)
+    x = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (v[:-1] + v[1:]) * DT, axis=0)])
+    return x[1:], v[1:]
+
+
+def test_drone_pushed_into_a_wall_stops_at_its_surface_and_slides_with_the_free_response():
+    v_cmd = [1.0, 0.5, 0.0]  # |accel| <= |v_cmd| / T_v = 3.7 < A_MAX: never saturated
+    pos, vel = fly(_world(boxes=[WALL]), [3.0, 0.0, 3.0], v_cmd)
+    x_free, v_free = free_response(v_cmd, len(pos))
+    touching = x_free[:, 0] + 3.0 >= 4.5 - R
+    assert 20 < np.argmax(touching) < 100  # the drone reaches the wall mid-flight
+    # before the wall: the free flight; from the touch on: centre at distance r from the face
+    np.testing.assert_allclose(pos[~touching, 0], 3.0 + x_free[~touching, 0], atol=1e-5)
+    np.testing.assert_allclose(pos[touching, 0], 4.5 - R, atol=1e-5)
+    np.testing.assert_allclose(vel[touching, 0], 0.0, atol=1e-6)
+    # along the wall: the free first-order response, untouched by the contact
+    np.testing.assert_allclose(pos[:, 1], x_free[:, 1], atol=1e-5)
+    np.testing.assert_allclose(vel[:, 1], v_free[:, 1], atol=1e-6)
+    t = DT * np.arange(1, len(pos) + 1)
+    np.testing.assert_allclose(vel[:, 1], 0.5 * (1 - np.exp(-t / T_V)), atol=0.5 * 0.06)
+    np.testing.assert_allclose(pos[:, 2], 3.0, atol=1e-6)
+
+
+def test_yawed_wall_stops_the_drone_at_distance_r_along_its_normal():
+    yaw = 0.4
+    pos, vel = fly(_world(boxes=[{**WALL, "yaw": yaw}]), [3.0, 0.0, 3.0], [1.0, 0.0, 0.0])
+    normal = np.array([-np.cos(yaw), -np.sin(yaw), 0.0])  # the face toward the drone
+    face_distance = (pos - np.array(WALL["center"])) @ normal - 0.5
+    assert face_distance[-1] == pytest.approx(R, abs=1e-5)
+    assert face_distance.min() >= R - 1e-5
+    assert abs(float(vel[-1] @ normal)) < 1e-5
+    tangent = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    assert vel[-1] @ tangent < -0.3  # slides: the command's tangential part (-sin 0.4 m/s)
+
+
+def test_drone_pushed_into_a_concave_corner_stops_at_distance_r_from_both_faces():
+    corner = _world(boxes=[WALL, {"center": [0.0, 2.5, 3.0], "size": [9.0, 1.0, 20.0]}])
+    pos, vel = fly(corner, [3.0, 0.0, 3.0], [1.0, 1.0, 0.0])
+    np.testing.assert_allclose(pos[-1], [4.5 - R, 2.0 - R, 3.0], atol=1e-5)
+    np.testing.assert_allclose(vel[-1], 0.0, atol=1e-5)
+    assert world_lib.np_signed_distance(corner, pos).min() >= R - 1e-5
+
+
+@pytest.mark.parametrize(
+    ("obstacles", "start_y"),
+    [
+        ({"cylinders": [{"center": [5.0, 0.0], "radius": 1.0, "z": [0.0, 10.0]}]}, 0.5),
+        ({"ellipsoids": [{"center": [5.0, 0.0, 3.0], "radii": [1.0, 1.5, 2.0]}]}, 1.0),
+        ({"boxes": [{"center": [5.5, 0.3, 3.0], "size": [1.0, 1.0, 20.0], "yaw": 0.7}]}, 0.5),
+    ],
+    ids=["cylinder", "ellipsoid", "box-edge"],
+)
+def test_drone_slides_around_a_convex_obstacle_never_closer_than_r(obstacles, start_y):
+    world = _world(**obstacles)
+    pos, vel = fly(world, [3.0, start_y, 3.0], [1.0, 0.0, 0.0])
+    clearance = world_lib.np_signed_distance(world, pos)
+    assert clearance.min() >= R - 1e-4
+    assert clearance.min() < R + 0.01  # it touched
+    assert pos[-1, 0] > 5.0  # and went on around it
+    assert np.all(np.isfinite(vel))
+
+
+def test_contact_gradients_are_finite_and_carry_the_tangential_command():
+    world = _world(boxes=[WALL])
+
+    def final_y(v):
+        pos, _ = _fly(world, jnp.array([3.0, 0.0, 3.0]), jnp.stack([1.0, v, 0.0]), None)
+        return pos[-1, 1], pos[-1, 0]
+
+    (y, x), (dy, dx) = jax.jvp(final_y, (jnp.float32(0.5),), (jnp.float32(1.0),))
+    grad = jax.grad(lambda v: final_y(v)[0] + final_y(v)[1])(jnp.float32(0.5))
+    x_free, _ = free_response([1.0, 1.0, 0.0], 120)
+    assert float(dy) == pytest.approx(x_free[-1, 1], rel=1e-4)  # y is linear in v_cmd's y
+    assert float(dx) == pytest.approx(0.0, abs=1e-6)  # x is held by the wall
+    assert np.isfinite(float(grad))
+
+
+def test_surface_normals_are_finite_for_a_centre_exactly_on_a_face_or_far_away():
+    world = _world(boxes=[WALL], cylinders=[{"center": [5.0, 5.0], "radius": 1.0, "z": [0, 9]}],
+                   capacity=(2, 2, 1))  # fmt: skip
+    pos = jnp.array([[4.5, 0.0, 3.0], [100.0, 0.0, 3.0]], jnp.float32)
+    surf = contact.surface(world, pos)
+    assert np.all(np.isfinite(np.asarray(surf.normal)))
+    np.testing.assert_array_equal(np.asarray(surf.normal)[0, 0], 0.0)  # on the face: skipped
+    grad = jax.grad(lambda p: jnp.sum(contact.surface(world, p).normal ** 2))(pos)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+# --- the simulator ---------------------------------------------------------------------------
+
+SMALL = dataclasses.replace(Config(), grid_shape=(24, 16, 6), grid_cell=1.0, t_max=6.0,
+                            n_neighbours=2, path_steps=24, controller="baseline",
+                            baseline_eq5=False)  # fmt: skip
+
+
+# no eq. 4 repulsion (φo = 0): the drones follow w1 around the box and cut into its corner
+PARAMS = make_params(phi_o=0.0)
+
+
+def small_world():
+    return world_lib.make_world(
+        boxes=[{"center": [10.0, 0.0, 0.0], "size": [1.0, 6.0, 100.0]}],
+        bounds=[[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]],
+        starts=[[5.0, -1.0, 3.0], [5.0, 1.0, 3.0], [3.5, 0.0, 3.0]],
+        goal=[21.0, 0.0, 3.0],
+    )
+
+
+@pytest.fixture(scope="module")
+def responses():
+    world, key = small_world(), jax.random.PRNGKey(0)
+    out = {}
+    for response in ("stop", "pass", "contact"):
+        cfg = dataclasses.replace(SMALL, collision_response=response)
+        out[response] = (cfg, sim.rollout(PARAMS, cfg, world, key))
+    return world, out
+
+
+def test_stop_ends_at_the_collision_pass_flies_through_contact_keeps_out(responses):
+    world, out = responses
+    clearance = {
+        r: world_lib.np_signed_distance(world, np.asarray(t.pos).reshape(-1, 3)).min()
+        for r, (_, t) in out.items()
+    }
+    stop, passed, touched = (out[r][1] for r in ("stop", "pass", "contact"))
+    assert not bool(stop.active[-1]) and bool(passed.active[-1]) and bool(touched.active[-1])
+    assert clearance["pass"] < 0.0  # a point mass flies through the box
+    assert clearance["contact"] >= R - 1e-4
+    for response, (cfg, traj) in out.items():
+        m = metrics.run_metrics(cfg, traj, world.starts, world.goal)
+        assert bool(m.obstacle_collision), response  # contact: a touch is a collision
+    assert float(np.min(np.asarray(touched.min_obstacle))) == pytest.approx(
+        clearance["contact"], abs=1e-5
+    )
+
+
+def test_contact_rollout_scan_equals_rollout_and_has_finite_gain_gradients(responses):
+    world, out = responses
+    cfg, traj = out["contact"]
+    scan = sim.rollout_scan(PARAMS, cfg, world, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(scan.pos), np.asarray(traj.pos))
+    smooth = dataclasses.replace(cfg, smooth_temperature=0.25)
+
+    def loss(params):
+        t = sim.rollout_scan(params, smooth, world, jax.random.PRNGKey(0))
+        return jnp.mean(jnp.sum((t.pos[-1] - world.goal) ** 2, -1))
+
+    grads = jax.jit(jax.grad(loss))(make_params(beta=0.05))
+    values = np.array([float(v) for v in dataclasses.asdict(grads).values()])
+    assert np.all(np.isfinite(values)) and np.any(values != 0.0)
+
+
+def test_contact_needs_drone_radius_below_collision_radius():
+    with pytest.raises(ValueError, match="drone_radius"):
+        validate_config(dataclasses.replace(Config(), collision_response="contact",
+                                            drone_radius=0.3))  # fmt: skip
+    with pytest.raises(ValueError, match=r"collision_response.*allowed.*'contact'"):
+        validate_config(dataclasses.replace(Config(), collision_response="bounce"))
+    with pytest.raises(ValueError, match="replaced by Config.collision_response"):
+        dataclasses.replace(Config(), stop_on_collision=False)
