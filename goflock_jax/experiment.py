@@ -29,8 +29,13 @@ from goflock_jax import world as world_lib
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
 from goflock_jax.types import Params, World
 
+# collision_response says how the collision flags were counted: under "stop" the run ended at
+# its first collision; under "pass" and "contact" it went on, and a flag marks any collision
+# over the whole flight (under "contact" every touch of an obstacle is one: the drone's centre
+# is then drone_radius < collision_radius from it, and min_obstacle is never below drone_radius).
 RUN_FIELDS = [
-    "controller", "run", "world", "success", "collision", "obstacle_collision",
+    "controller", "run", "world", "collision_response", "success", "collision",
+    "obstacle_collision",
     "interagent_collision", "arrived", "D", "CS", "AV", "min_interagent", "min_obstacle",
     "time_to_goal", "duration", "planner_converged",
 ]  # fmt: skip
@@ -124,16 +129,18 @@ def check_grid(cfg: Config, world: World, name: str) -> None:
         )
 
 
-def _row(controller: str, run: int, name: str, m: dict) -> dict:
-    row = {"controller": controller, "run": run, "world": name}
-    for key in RUN_FIELDS[3:]:
+def _row(cfg: Config, run: int, name: str, m: dict) -> dict:
+    row = {"controller": cfg.controller, "run": run, "world": name,
+           "collision_response": cfg.collision_response}  # fmt: skip
+    for key in RUN_FIELDS[4:]:
         value = m[key]
         row[key] = bool(value) if value.dtype == bool else float(value)
     return row
 
 
 def read_runs(path: Path) -> dict[str, np.ndarray]:
-    """runs.csv as columns (controller/world as str, flags as bool, metrics as float)."""
+    """runs.csv as columns (controller/world/collision_response as str, flags as bool, metrics
+    as float)."""
     if not path.exists() or path.stat().st_size == 0:
         return {}
     with path.open() as f:
@@ -141,7 +148,7 @@ def read_runs(path: Path) -> dict[str, np.ndarray]:
         header = next(reader, None)
         rows = [r for r in reader if len(r) == len(header)]  # a torn last line is dropped
     cols = {name: np.array([r[i] for r in rows]) for i, name in enumerate(header)}
-    for name in RUN_FIELDS[3:]:
+    for name in RUN_FIELDS[4:]:
         text = cols[name]
         is_flag = len(text) and text[0] in ("True", "False")
         cols[name] = text == "True" if is_flag else text.astype(np.float64)
@@ -284,7 +291,7 @@ def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, ids: list[int]
     m["planner_converged"] = np.asarray(traj.planner_converged)
     rows, trajs = [], {}
     for i, (run, name) in enumerate(zip(ids, names, strict=True)):
-        rows.append(_row(cfg.controller, run, name, {k: v[i] for k, v in m.items()}))
+        rows.append(_row(cfg, run, name, {k: v[i] for k, v in m.items()}))
         if run < FIGURE_RUNS:  # only these trajectories leave the device
             trajs[run] = {
                 "pos": np.asarray(traj.pos[i]), "vel": np.asarray(traj.vel[i]),

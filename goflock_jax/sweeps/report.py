@@ -156,7 +156,7 @@ def read_rows(study_dir: Path) -> list[dict]:
             for k, v in r.items():
                 if v in ("True", "False"):
                     out[k] = v == "True"
-                elif k not in ("controller", "world"):
+                elif k not in ("controller", "world", "collision_response"):
                     out[k] = float(v)
             out["run"] = int(out["run"])
             rows.append(out)
