@@ -76,6 +76,8 @@ def _tracking_noise(cfg: Config, v_cmd: jax.Array, key: jax.Array) -> jax.Array:
 
 def make_dynamics(cfg: Config, world=None) -> Dynamics:
     """The drone model named by ``cfg.dynamics``, stepping one navigation tick (1/nav_hz s).
+    ``world`` (a World, traced or not) is needed by MJX under ``collision_response =
+    "contact"``: its obstacles become MuJoCo geoms (`quadrotor.contact_mj_model`).
 
     - ``point``: `point_mass_step`.
     - ``quadrotor`` / ``mjx``: the rigid-body X-frame of `quadrotor` (JAX twin / MuJoCo MJX)
@@ -100,7 +102,14 @@ def make_dynamics(cfg: Config, world=None) -> Dynamics:
 
     from goflock_jax import quadrotor
 
-    quad = quadrotor.make_quadrotor_dynamics(cfg.dynamics, cfg.dt, cfg.physics_hz)
+    # under contact, MJX touches the world's obstacles as geoms (the others: contact.project)
+    touching = cfg.dynamics == "mjx" and cfg.collision_response == "contact"
+    if touching and world is None:
+        raise ValueError("dynamics = 'mjx' with collision_response = 'contact' needs the world")
+    quad = quadrotor.make_quadrotor_dynamics(
+        cfg.dynamics, cfg.dt, cfg.physics_hz, obstacles=world if touching else None,
+        drone_radius=cfg.drone_radius,
+    )  # fmt: skip
 
     def quad_step(state, v_cmd, key):
         v_cmd = _tracking_noise(cfg, v_cmd, key)

@@ -236,6 +236,80 @@ def _mjx_model_and_data(timestep: float):
         return model, mjx.make_data(model)
 
 
+# --------------------------------------------------------------------------------------------
+# obstacles as MuJoCo geoms (Config.collision_response = "contact" under mjx)
+# --------------------------------------------------------------------------------------------
+
+_OBSTACLE_KINDS = (  # (World field prefix, MuJoCo geom type)
+    ("box", mujoco.mjtGeom.mjGEOM_BOX),
+    ("cyl", mujoco.mjtGeom.mjGEOM_CYLINDER),
+    ("ell", mujoco.mjtGeom.mjGEOM_ELLIPSOID),
+)
+_PARKED = 1e4  # m: where geoms of masked (padding) primitives wait, as world.PAD_CENTER
+
+
+def contact_mj_model(
+    capacity: tuple[int, int, int], drone_radius: float, timestep: float | None = None
+) -> mujoco.MjModel:
+    """``assets/quadrotor.xml`` with a world to touch: NB boxes, NC cylinders and NE ellipsoids
+    (``capacity``, a World's padded counts, so one compiled model serves every world of that
+    kind; all parked far away until `place_obstacles`) and the drone's collision body replaced
+    by one frictionless sphere of ``drone_radius`` at its centre of mass (the frame's own geoms
+    take no part in contacts). Only sphere-obstacle pairs exist (contype/conaffinity)."""
+    spec = mujoco.MjSpec.from_file(str(ASSET_PATH))
+    for geom in spec.geoms:
+        geom.contype, geom.conaffinity = 0, 0
+    spec.body("quad").add_geom(
+        name="contact_sphere", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[drone_radius, 0, 0],
+        contype=1, conaffinity=0, condim=1, group=3,
+    )  # fmt: skip
+    for (prefix, geom_type), count in zip(_OBSTACLE_KINDS, capacity, strict=True):
+        for i in range(count):
+            spec.worldbody.add_geom(
+                name=f"{prefix}{i}", type=geom_type, size=[1.0, 1.0, 1.0], pos=[_PARKED] * 3,
+                contype=0, conaffinity=1, condim=1,
+            )  # fmt: skip
+    model = spec.compile()
+    if timestep is not None:
+        model.opt.timestep = timestep
+    return model
+
+
+@functools.lru_cache(maxsize=8)
+def _contact_model_and_data(capacity: tuple[int, int, int], drone_radius: float, timestep: float):
+    with jax.ensure_compile_time_eval():
+        mj = contact_mj_model(capacity, drone_radius, timestep)
+        ids = {
+            prefix: np.array([mj.geom(f"{prefix}{i}").id for i in range(n)], np.int32)
+            for (prefix, _), n in zip(_OBSTACLE_KINDS, capacity, strict=True)
+        }
+        model = mjx.put_model(mj)
+        return model, mjx.make_data(model), ids
+
+
+def place_obstacles(model: mjx.Model, ids: dict, world) -> mjx.Model:
+    """``model`` (from `contact_mj_model`) with its obstacle geoms at the primitives of
+    ``world`` (a goflock_jax World; traced arrays are fine): boxes (half edges, yaw about z),
+    vertical cylinders (radius, half height), axis-aligned ellipsoids; masked ones parked."""
+    far = jnp.full(3, _PARKED, jnp.float32)
+    c = world.cyl_z
+    cyl_pos = jnp.concatenate([world.cyl_center, 0.5 * (c[:, :1] + c[:, 1:])], axis=1)
+    cyl_size = jnp.stack([world.cyl_radius, 0.5 * (c[:, 1] - c[:, 0]), world.cyl_radius], 1)
+    blocks = {
+        "box": (world.box_center, 0.5 * world.box_size, yaw_to_quat(world.box_yaw), world.box_mask),
+        "cyl": (cyl_pos, cyl_size, yaw_to_quat(jnp.zeros_like(world.cyl_radius)), world.cyl_mask),
+        "ell": (world.ell_center, world.ell_radii, yaw_to_quat(jnp.zeros(world.ell_mask.shape)),
+                world.ell_mask),
+    }  # fmt: skip
+    geom_pos, geom_size, geom_quat = model.geom_pos, model.geom_size, model.geom_quat
+    for prefix, (pos, size, quat, mask) in blocks.items():
+        idx = ids[prefix]
+        geom_pos = geom_pos.at[idx].set(jnp.where(mask[:, None], pos, far))
+        geom_size = geom_size.at[idx].set(size)
+        geom_quat = geom_quat.at[idx].set(quat)
+    return model.replace(geom_pos=geom_pos, geom_size=geom_size, geom_quat=geom_quat)
+
+
 def default_physics_dt() -> float:
     """The physics dt written in ``assets/quadrotor.xml``."""
     return float(load_mj_model().opt.timestep)
@@ -503,13 +577,15 @@ def mjx_step(
     model: mjx.Model | None = None,
     params: QuadParams | None = None,
     yaw_cmd=None,
+    data0: mjx.Data | None = None,
 ) -> QuadState:
     """One navigation tick of the MJX model: ``n_substeps`` (static) ``mjx.step`` calls with the
     controller evaluated before each, ``v_cmd`` f32[M,3] held. ``model`` defaults to the XML's
-    (its ``opt.timestep`` is the physics dt); each drone gets its own ``mjx.Data``."""
+    (its ``opt.timestep`` is the physics dt); each drone gets its own ``mjx.Data``, made from
+    ``data0`` (default: ``mjx.make_data(model)``)."""
     if model is None:
         model, data0 = _mjx_model_and_data(default_physics_dt())
-    else:
+    elif data0 is None:
         data0 = mjx.make_data(model)
     p = _default_params() if params is None else params
     dt = model.opt.timestep
@@ -544,9 +620,14 @@ def make_quadrotor_dynamics(
     nav_dt: float = DEFAULT_NAV_DT,
     physics_hz: float = DEFAULT_PHYSICS_HZ,
     params: QuadParams | None = None,
+    obstacles=None,
+    drone_radius: float = 0.15,
 ) -> QuadDynamics:
     """Build ``(init_fn, step_fn)`` for ``kind`` in :data:`KINDS`, advancing one navigation tick
     of ``nav_dt`` s per call with ``nav_dt * physics_hz`` (must be an integer) physics steps.
+
+    ``obstacles`` (``"mjx"`` only): a goflock_jax World whose primitives become MuJoCo geoms
+    that the drone, a sphere of ``drone_radius``, touches (`contact_mj_model`).
 
     ``init_fn(pos f32[M,3], yaw=0.0) -> QuadState`` and
     ``step_fn(state, v_cmd f32[M,3], yaw_cmd=None) -> QuadState`` are pure and jit/vmap-able;
@@ -554,6 +635,8 @@ def make_quadrotor_dynamics(
     """
     if kind not in KINDS:
         raise ValueError(f"unknown quadrotor dynamics {kind!r}; choose one of {KINDS}")
+    if obstacles is not None and kind != "mjx":
+        raise ValueError(f"obstacles are MuJoCo geoms of the mjx model only, not of {kind!r}")
     n = substeps_for(nav_dt, physics_hz)
     dt = nav_dt / n
     p = _default_params() if params is None else params
@@ -567,10 +650,21 @@ def make_quadrotor_dynamics(
         def step_fn(state: QuadState, v_cmd, yaw_cmd=None) -> QuadState:
             return quad_step(state, v_cmd, n, dt=dt, params=p, yaw_cmd=yaw_cmd)
 
-    else:
+    elif obstacles is None:
         model, _ = _mjx_model_and_data(dt)
 
         def step_fn(state: QuadState, v_cmd, yaw_cmd=None) -> QuadState:
             return mjx_step(state, v_cmd, n, model=model, params=p, yaw_cmd=yaw_cmd)
+
+    else:
+        from goflock_jax.world import world_capacity
+
+        template, data0, ids = _contact_model_and_data(
+            world_capacity(obstacles), float(drone_radius), dt
+        )
+        model = place_obstacles(template, ids, obstacles)
+
+        def step_fn(state: QuadState, v_cmd, yaw_cmd=None) -> QuadState:
+            return mjx_step(state, v_cmd, n, model=model, params=p, yaw_cmd=yaw_cmd, data0=data0)
 
     return QuadDynamics(init_fn=init_fn, step_fn=step_fn, n_substeps=n, physics_dt=dt, params=p)

@@ -13,8 +13,9 @@ import pytest
 
 from goflock_jax import contact, metrics, sim
 from goflock_jax import world as world_lib
-from goflock_jax.dynamics import point_mass_step
+from goflock_jax.dynamics import make_dynamics, point_mass_step
 from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.types import replace
 
 R = 0.15  # Config.drone_radius
 DT, T_V, A_MAX = 1.0 / 30.0, 0.3, 6.0  # the point mass's defaults
@@ -213,3 +214,49 @@ def test_contact_needs_drone_radius_below_collision_radius():
         validate_config(dataclasses.replace(Config(), collision_response="bounce"))
     with pytest.raises(ValueError, match="replaced by Config.collision_response"):
         dataclasses.replace(Config(), stop_on_collision=False)
+
+
+# --- rigid bodies: the quadrotor twin (contact.project) and MJX (MuJoCo's contacts) ---------
+
+
+def fly_rigid(dynamics: str, ticks: int = 120):
+    """One rigid-body drone under v_cmd = (1, 0.5, 0) m/s toward the wall of `fly`."""
+    world = _world(boxes=[WALL], capacity=(2, 1, 1))  # a padded box: parked as a MuJoCo geom
+    cfg = dataclasses.replace(Config(), dynamics=dynamics, collision_response="contact")
+    v_cmd = jnp.array([[1.0, 0.5, 0.0]])
+
+    @jax.jit
+    def run(world):
+        dyn = make_dynamics(cfg, world)
+
+        def tick(c, _):
+            state, surf = c
+            state = dyn.step(state, v_cmd, None)
+            if dynamics != "mjx":
+                pos, vel = contact.project(surf, state.pos, state.vel, R)
+                state = replace(state, pos=pos, vel=vel)
+            return (state, contact.surface(world, state.pos)), (state.pos[0], state.vel[0])
+
+        c0 = (dyn.init(world.starts), contact.surface(world, world.starts))
+        return jax.lax.scan(tick, c0, None, length=ticks)[1]
+
+    pos, vel = run(world)
+    return np.asarray(pos, np.float64), np.asarray(vel, np.float64)
+
+
+@pytest.mark.parametrize("dynamics", ["quadrotor", pytest.param("mjx", marks=pytest.mark.slow)])
+def test_rigid_body_pushed_into_a_wall_stops_at_the_point_mass_answer_and_slides(dynamics):
+    pos, vel = fly_rigid(dynamics)
+    pm_pos, pm_vel = fly(_world(boxes=[WALL]), [3.0, 0.0, 3.0], [1.0, 0.5, 0.0])
+    # the point mass: centre r from the face, at rest along the normal, sliding at ~0.5 m/s
+    assert pm_pos[-1, 0] == pytest.approx(4.5 - R, abs=1e-5)
+    # the projection is exact; MuJoCo's soft contact lets the sphere in by millimetres
+    tol = 1e-5 if dynamics == "quadrotor" else 0.01
+    assert pos[-30:, 0] == pytest.approx(pm_pos[-30:, 0], abs=min(tol, 2e-3))
+    assert pos[:, 0].max() <= 4.5 - R + tol
+    assert np.abs(vel[-30:, 0]).max() < 0.01
+    # sliding: the tangential velocity converges to the command as the point mass's does, and
+    # the distance slid differs only by the two models' transients
+    assert vel[-1, 1] == pytest.approx(pm_vel[-1, 1], abs=0.02)
+    assert pos[-1, 1] == pytest.approx(pm_pos[-1, 1], abs=0.15)
+    assert np.abs(pos[:, 2] - 3.0).max() < 0.02  # it holds its altitude
