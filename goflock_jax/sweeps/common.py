@@ -20,7 +20,7 @@ import jax
 from goflock_jax import world as world_lib
 from goflock_jax.cli import _parse_set, _split_settings
 from goflock_jax.experiment import Study, format_table, run_study
-from goflock_jax.params import PERCEPTIONS, Config, make_params
+from goflock_jax.params import COLLISION_RESPONSES, PERCEPTIONS, Config, make_params
 
 # The reported setting of Experiments 1, 2 and the ablation (and of the readings' defaults):
 # each drone's depth map, as the paper's method and simulations use it, and flights that go on
@@ -49,13 +49,9 @@ EXPERIMENTS = {
 
 def collision_config(response: str) -> dict:
     """The Config override for a collision response (stop | pass | contact)."""
-    fields = {f.name for f in dataclasses.fields(Config)}
-    if "collision_response" in fields:
-        return {"collision_response": response}
-    # Until Config.collision_response exists (branch fidelity-contact): stop and pass only.
-    if response not in ("stop", "pass"):
-        raise ValueError(f"--collision {response!r} needs Config.collision_response")
-    return {"stop_on_collision": response == "stop"}
+    if response not in COLLISION_RESPONSES:
+        raise ValueError(f"--collision {response!r}; allowed: {list(COLLISION_RESPONSES)}")
+    return {"collision_response": response}
 
 
 def parser(description: str, runs: int, seed: int = 0) -> argparse.ArgumentParser:

@@ -289,10 +289,7 @@ def verdict(ok) -> str:
 
 
 def _config_text(cfg: dict) -> str:
-    collision = cfg.get("collision_response")
-    if collision is None:
-        collision = "stop" if cfg.get("stop_on_collision", True) else "pass"
-    return f"{cfg['perception']}, {collision}"
+    return f"{cfg['perception']}, {cfg['collision_response']}"
 
 
 def runs_section(data: Path, lines: list[str]) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import metrics
-from goflock_jax.params import Config, params_to_dict
+from goflock_jax.params import params_to_dict
 from goflock_jax.sweeps import ablation, common, exp1, exp2, forest, readings, report
 
 
@@ -26,22 +26,17 @@ def args_of(module, argv, runs):
     return p.parse_args(argv)
 
 
-COLLISION = common.collision_config(common.REPORTED_COLLISION) if "collision_response" in {
-    f.name for f in dataclasses.fields(Config)} else {}  # fmt: skip
 
 
 def test_each_sweep_fixes_the_papers_settings(tmp_path):
     out = ["--out", str(tmp_path)]
-    if not COLLISION:  # before Config.collision_response exists, test with pass
-        out += ["--collision", "pass"]
     s1 = exp1.studies(args_of(exp1, out, 200))
     assert list(s1) == ["wall-depth", "wall-known"]
     for perception, s in zip(("depth", "known"), s1.values(), strict=True):
         assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed) == (
             "wall", ("mcguire", "goflock"), 9, 200, common.EVALUATION_SEED)  # fmt: skip
         assert s.cfg.perception == perception
-        for field, value in COLLISION.items():
-            assert getattr(s.cfg, field) == value
+        assert s.cfg.collision_response == "contact"
     assert common.EVALUATION_SEED != common.TUNING_SEED
     s2 = exp2.studies(args_of(exp2, out, 200))["pillars-depth"]
     assert (s2.scenario, s2.controllers, s2.n_agents) == ("pillars", ("baseline", "goflock"), 9)
@@ -69,12 +64,7 @@ def test_each_sweep_fixes_the_papers_settings(tmp_path):
 def test_readings_change_one_factor_at_a_time(tmp_path):
     """Every reading's studies equal the default's but for the one field it names."""
     argv = ["--out", str(tmp_path)]
-    if not COLLISION:
-        argv += ["--readings", ",".join(r for r in readings.READINGS if "contact" not in r)]
-    try:
-        st = readings.studies(args_of(readings, argv, 100))
-    except ValueError:  # the default needs collision_response = contact
-        pytest.skip("Config.collision_response is not merged yet")
+    st = readings.studies(args_of(readings, argv, 100))
     default = {k.split("/")[1]: v for k, v in st.items() if k.startswith("default/")}
     assert list(default) == ["exp2", "ablation", "exp1"]
     assert default["exp2"].cfg.perception == "depth"
@@ -118,8 +108,6 @@ def _rows(path):
 
 
 TINY = ["--runs", "2", "--set", "t_max=2", "--quiet", "--perception", "known"]
-if not COLLISION:
-    TINY += ["--collision", "pass"]
 
 
 def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
@@ -198,9 +186,8 @@ def test_exp1_exp2_readings_and_forest_tiny(tmp_path):
     forest.main(["--out", str(tmp_path / "forest"), "--perception", "known", *TINY[:5]])
     for key in ("phi1", "phi2"):
         assert len(_rows(tmp_path / "forest" / key / "runs.csv")) == 4
-    if COLLISION:
-        argv = ["--out", str(tmp_path / "readings"), *TINY[:5], "--experiments", "ablation",
-                "--readings", "perception-known,collision_response-pass"]  # fmt: skip
-        readings.main(argv)
-        for reading in ("perception-known", "collision_response-pass"):
-            assert len(_rows(tmp_path / "readings" / reading / "ablation" / "runs.csv")) == 6
+    argv = ["--out", str(tmp_path / "readings"), *TINY[:5], "--experiments", "ablation",
+            "--readings", "perception-known,collision_response-pass"]  # fmt: skip
+    readings.main(argv)
+    for reading in ("perception-known", "collision_response-pass"):
+        assert len(_rows(tmp_path / "readings" / reading / "ablation" / "runs.csv")) == 6
