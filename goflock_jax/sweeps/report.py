@@ -27,6 +27,7 @@ from goflock_jax.experiment import read_runs
 from goflock_jax.sweeps.readings import READINGS, SAME_AS_MAIN
 
 SWEEPS = ("exp1", "exp2", "ablation", "forest", "readings")
+TARGET_RUNS = {"exp1": 200, "exp2": 200, "ablation": 100, "forest": 200, "readings": 100}
 # The paper's Table 2 (mean ± std over 20 / 30 runs).
 PAPER_TABLE2 = {
     ("exp1", "mcguire"): {"D": (2.27, 0.14), "CS": (0.78, 0.04), "AV": (1.17, 0.10)},
@@ -296,8 +297,12 @@ def runs_section(data: Path, lines: list[str]) -> None:
     lines += [
         "## What was run (every cell and its run count)",
         "",
-        "| sweep | study | perception, collision response | runs per controller |",
-        "|---|---|---|---|",
+        "Target run counts (the issue's): Exp. 1 and 2 200 per method, the ablation 100 per "
+        "mode, each readings cell 100, the forest 100 per layout and speed (200 per study). A "
+        "study below its target is one still running or stopped; `--resume` completes it.",
+        "",
+        "| sweep | study | perception, collision response | runs per controller | target |",
+        "|---|---|---|---|---|",
     ]
     any_found = False
     for sweep in SWEEPS:
@@ -308,12 +313,15 @@ def runs_section(data: Path, lines: list[str]) -> None:
             summary = json.loads((study / "summary.json").read_text())
             cfg = json.loads((study / "study.json").read_text())["config"]
             counts = ", ".join(f"{c} {s['n_runs']}" for c, s in summary.items())
+            target = TARGET_RUNS[sweep]
+            done = all(x["n_runs"] >= target for x in summary.values())
             lines.append(
-                f"| {sweep} | {study.relative_to(root)} | {_config_text(cfg)} | {counts} |"
+                f"| {sweep} | {study.relative_to(root)} | {_config_text(cfg)} | {counts} "
+                f"| {target}{'' if done else ' (not reached)'} |"
             )
             any_found = True
     if not any_found:
-        lines.append("| — | nothing collected yet | | |")
+        lines.append("| — | nothing collected yet | | | |")
     lines.append("")
 
 
