@@ -260,3 +260,34 @@ def test_rigid_body_pushed_into_a_wall_stops_at_the_point_mass_answer_and_slides
     assert vel[-1, 1] == pytest.approx(pm_vel[-1, 1], abs=0.02)
     assert pos[-1, 1] == pytest.approx(pm_pos[-1, 1], abs=0.15)
     assert np.abs(pos[:, 2] - 3.0).max() < 0.02  # it holds its altitude
+
+
+# --- the paper's Baseline without eq. 5 in random pillar fields ------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("dynamics", "seeds", "t_max"), [("point", (21, 22), 45.0),
+                                                          ("mjx", (23,), 8.0)])  # fmt: skip
+def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
+    dynamics, seeds, t_max
+):
+    worlds = world_lib.scenario_batch("pillars", seeds)
+    cfg = dataclasses.replace(
+        Config(), controller="baseline", baseline_eq5=False, collision_response="contact",
+        dynamics=dynamics, t_max=t_max,
+        grid_shape=world_lib.grid_shape_for_bounds(world_lib.SCENARIO_BOUNDS["pillars"]),
+    )  # fmt: skip
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    traj = sim.batch_rollout(make_params(), cfg, worlds, keys)
+    m = metrics.batch_run_metrics(cfg, traj, worlds.starts, worlds.goal)
+    soft = 0.0 if dynamics == "point" else 0.02  # MuJoCo's soft contact: millimetres in
+    clearance = []
+    for i in range(len(seeds)):
+        world = world_lib.world_at(worlds, i)
+        pos = np.asarray(traj.pos[i]).reshape(-1, 3)
+        clearance.append(world_lib.np_signed_distance(world, pos).min())
+        assert clearance[-1] >= R - 1e-4 - soft
+        # the run ends only at the goal or the time limit, never at a collision
+        assert bool(m.arrived[i]) or bool(traj.active[i, -1])
+    assert min(clearance) < R + 0.01  # the Baseline does push into the pillars: a touch ...
+    assert np.all(np.asarray(m.obstacle_collision)[np.array(clearance) < R + 0.01])  # counted
