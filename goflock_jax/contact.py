@@ -4,9 +4,10 @@ Each drone is a sphere of radius r = ``Config.drone_radius`` that cannot enter a
 stops at the surface and slides along it. One geometry pass per tick does the work, the pass that
 also gives the tick's ``min_obstacle``: `surface` evaluates, for every drone i and primitive k,
 the signed distance s_k(x_i) and the outward unit normal n_k (the gradient of s_k, from the
-nearest surface point). The next tick's dynamics proposes x; `project` moves it onto
+nearest surface point), and keeps the ``NEAREST`` primitives of least s_k. The next tick's
+dynamics proposes x; `project` moves it onto
 
-    s_k + n_k · (x - x_old) >= r        for every primitive k.
+    s_k + n_k · (x - x_old) >= r        for each of those primitives k.
 
 Every primitive is convex, so its signed distance is a convex function and its linearisation at
 x_old is a lower bound: s_k(x) >= s_k + n_k · (x - x_old). A point that satisfies the linearised
@@ -19,7 +20,10 @@ Fejér monotone (it moves x no farther from any feasible point, x_old among them
 feasible), so even where the rounds do not reach a feasible point (an acute concave corner) x
 stays within one step of x_old and, s_k being 1-Lipschitz, the clearance is at least r minus the
 tick's step: a centre enters an obstacle only at a speed above r · nav_hz (4.5 m/s at the
-defaults). Two perpendicular faces (a corner) are solved exactly in two rounds.
+defaults). Two perpendicular faces (a corner) are solved exactly in two rounds. The same bound
+says which primitives can bind at all: those with s_k < r + step. Keeping the ``NEAREST`` = 4
+therefore loses nothing unless more than 4 primitives lie within r + one step (0.22 m at 2 m/s)
+of a drone's centre, and it halves the cost of the contact (bench/contact.py).
 
 The velocity loses its component into every constraint the drone touches after the projection
 (n_k · v >= 0, the same rounds), so the motion along the surface is what the dynamics gave.
@@ -36,15 +40,17 @@ from goflock_jax import world as world_lib
 from goflock_jax.types import World, pytree_dataclass
 
 PROJECTION_ROUNDS = 4
+NEAREST = 4  # primitives per drone that the projection considers (module docstring)
 _TOUCH_TOLERANCE = 1e-4  # m: a constraint within this of being active is touched
 _MIN_NORMAL_LENGTH = 1e-7  # m: below this centre-to-surface distance the normal is undefined
 
 
 @pytree_dataclass
 class Surface:
-    """The obstacles seen from every drone at ``pos`` f32[M,3]: signed distance ``sd``
-    f32[M,K] per primitive (FAR where masked) and outward unit ``normal`` f32[M,K,3] (zero
-    where masked or undefined)."""
+    """The C = min(NEAREST, K) primitives nearest every drone at ``pos`` f32[M,3], nearest
+    first: signed distance ``sd`` f32[M,C] (FAR where masked; ``sd[:, 0]`` is the drone's
+    signed distance to the obstacles) and outward unit ``normal`` f32[M,C,3] (zero where masked
+    or undefined)."""
 
     pos: jax.Array
     sd: jax.Array
@@ -55,12 +61,13 @@ def surface(world: World, pos: jax.Array) -> Surface:
     """One pass over every primitive for every drone at pos f32[M,3]."""
 
     def one(p):
-        sd, nearest = world_lib.primitive_distances(world, p)
-        d = p - nearest
+        sd, points = world_lib.primitive_distances(world, p)
+        _, k = jax.lax.top_k(-sd, min(NEAREST, sd.shape[0]))
+        sd, d = sd[k], p - points[k]
         sq = jnp.sum(d * d, axis=-1)
         ok = (sq > _MIN_NORMAL_LENGTH**2) & (sd < 0.5 * world_lib.FAR)
         inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
-        # outside, p - nearest points out of the obstacle; inside, into it
+        # outside, p - nearest point points out of the obstacle; inside, into it
         sign = jnp.where(sd >= 0, 1.0, -1.0)
         return sd, (sign * inv)[:, None] * d
 

@@ -93,7 +93,7 @@ def _obstacle_clearance(cfg: Config, world: World, pos: jax.Array):
     if not _kinematic_contact(cfg):
         return min_obstacle_distance(world, pos), None
     surf = contact.surface(world, pos)
-    return jnp.min(surf.sd), surf
+    return jnp.min(surf.sd[:, 0]), surf
 
 
 def _initial_carry(
