@@ -14,6 +14,7 @@ import pytest
 from goflock_jax import contact, metrics, sim
 from goflock_jax import world as world_lib
 from goflock_jax.dynamics import make_dynamics, point_mass_step
+from goflock_jax.experiment import world_seed
 from goflock_jax.params import Config, make_params, validate_config
 from goflock_jax.types import replace
 
@@ -266,8 +267,12 @@ def test_rigid_body_pushed_into_a_wall_stops_at_the_point_mass_answer_and_slides
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("dynamics", "seeds", "t_max"), [("point", (21, 22), 45.0),
-                                                          ("mjx", (23,), 8.0)])  # fmt: skip
+@pytest.mark.parametrize(("dynamics", "seeds", "t_max"), [
+    ("point", (21, 22), 45.0),
+    # MJX is slow on CPU: 12 s of run 0 of `goflock run` (world seed 2968811710), which reaches
+    # the first pillars by then (README, Measured)
+    ("mjx", (world_seed(0, 0),), 12.0),
+])  # fmt: skip
 def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
     dynamics, seeds, t_max
 ):
@@ -277,7 +282,7 @@ def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
         dynamics=dynamics, t_max=t_max,
         grid_shape=world_lib.grid_shape_for_bounds(world_lib.SCENARIO_BOUNDS["pillars"]),
     )  # fmt: skip
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(len(seeds))])  # no noise: unused
     traj = sim.batch_rollout(make_params(), cfg, worlds, keys)
     m = metrics.batch_run_metrics(cfg, traj, worlds.starts, worlds.goal)
     soft = 0.0 if dynamics == "point" else 0.02  # MuJoCo's soft contact: millimetres in
