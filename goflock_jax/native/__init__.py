@@ -9,23 +9,29 @@ descent, line of sight, the nearest occupied voxels and the 3 x 3 x 3 dilation.
 
 The library is compiled with the system's C++ compiler the first time it is needed (a few
 seconds), into ``$GOFLOCK_NATIVE_CACHE`` (default ``~/.cache/goflock_jax``) under a name that
-hashes the source, the flags and the jaxlib version, and loaded from there afterwards. It is
-compiled for several instruction sets (GCC ``target_clones``: AVX-512, AVX2, baseline), so a
-cache shared by different machines stays valid. It is used only on the CPU backend;
-``GOFLOCK_NATIVE=0`` turns it off. Without a compiler, or if the build fails, a warning says
-why once and the pure-JAX path runs (same numbers, slower).
+hashes the source, the flags, the jaxlib version, the CPU architecture and the compiler's path
+and version, and loaded from there afterwards. On x86-64 Linux it is compiled for several
+instruction sets (GCC ``target_clones``: AVX-512, AVX2, baseline), so a cache shared by
+different machines stays valid; elsewhere (aarch64, macOS) for the baseline of the
+architecture. The compiler gets ``$GOFLOCK_NATIVE_TIMEOUT`` seconds (default 300). The first
+load is serialised by a lock (threads that need the kernels at once build it once). It is used
+only on the CPU backend; ``GOFLOCK_NATIVE=0`` turns it off. Without a compiler, with
+``GOFLOCK_NATIVE=0``, or if the build fails or times out, a warning says why once and the
+pure-JAX path runs (same numbers, slower).
 """
 
 from __future__ import annotations
 
 import ctypes
-import functools
 import hashlib
 import os
 import pathlib
+import platform
 import shutil
 import subprocess
+import sys
 import tempfile
+import threading
 import warnings
 
 import jax
@@ -42,6 +48,46 @@ TARGETS = {
     "goflock_nearest_voxels": "GoflockNearestVoxels",
 }
 FLAGS = ("-O3", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
+DEFAULT_TIMEOUT_S = 300.0
+_FALLBACK = "the planner runs in pure JAX (same results, slower)"
+
+
+def build_flags(machine: str | None = None, system: str | None = None) -> tuple[str, ...]:
+    """The compiler flags on this CPU architecture and OS: ``target_clones`` (several
+    instruction sets in one library) needs x86-64 and an ELF loader with ifuncs (Linux)."""
+    machine = (machine or platform.machine()).lower()
+    system = system or sys.platform
+    clones = machine in ("x86_64", "amd64") and system.startswith("linux")
+    return FLAGS + (("-DGOFLOCK_TARGET_CLONES",) if clones else ())
+
+
+def _timeout_s() -> float:
+    text = os.environ.get("GOFLOCK_NATIVE_TIMEOUT", "")
+    try:
+        value = float(text) if text else DEFAULT_TIMEOUT_S
+    except ValueError:
+        value = -1.0
+    if not value > 0:
+        raise RuntimeError(f"GOFLOCK_NATIVE_TIMEOUT = {text!r} must be a number of seconds > 0")
+    return value
+
+
+def _run(cmd: list[str], timeout: float) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(
+            f"{cmd[0]} did not finish within {timeout:g} s (GOFLOCK_NATIVE_TIMEOUT)"
+        ) from None
+
+
+def compiler_version(compiler: str, timeout: float) -> str:
+    """First line of ``compiler --version`` (part of the cache key)."""
+    done = _run([compiler, "--version"], timeout)
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"{compiler} --version failed: {done.stderr.strip()[-500:]}")
+    return lines[0]
 
 
 def _cache_dir() -> pathlib.Path:
@@ -56,9 +102,13 @@ def _build(compiler: str) -> pathlib.Path:
     import jaxlib
 
     include = jax.ffi.include_dir()
-    key = hashlib.sha256(
-        SOURCE.read_bytes() + " ".join(FLAGS).encode() + jaxlib.__version__.encode()
-    ).hexdigest()[:16]
+    timeout = _timeout_s()
+    flags = build_flags()
+    identity = [
+        " ".join(flags), jaxlib.__version__, platform.machine(), sys.platform, compiler,
+        compiler_version(compiler, timeout),
+    ]  # fmt: skip
+    key = hashlib.sha256(SOURCE.read_bytes() + "\n".join(identity).encode()).hexdigest()[:16]
     lib = _cache_dir() / f"libgoflock_wavefront_{key}.so"
     if lib.exists():
         return lib
@@ -67,8 +117,8 @@ def _build(compiler: str) -> pathlib.Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
     os.close(fd)
     try:
-        cmd = [compiler, *FLAGS, "-isystem", include, str(SOURCE), "-o", tmp]
-        done = subprocess.run(cmd, capture_output=True, text=True)
+        cmd = [compiler, *flags, "-isystem", include, str(SOURCE), "-o", tmp]
+        done = _run(cmd, timeout)
         if done.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
         os.replace(tmp, lib)
@@ -78,17 +128,29 @@ def _build(compiler: str) -> pathlib.Path:
     return lib
 
 
-@functools.cache
+_LOAD_LOCK = threading.Lock()
+_loaded: bool | None = None  # None until the first _load()
+
+
 def _load() -> bool:
-    """Build, load and register the kernel once per process; False (with a warning) if not."""
+    """Build, load and register the kernels once per process (thread-safe); False (with a
+    warning saying why) if not."""
+    global _loaded
+    if _loaded is None:
+        with _LOAD_LOCK:
+            if _loaded is None:
+                _loaded = _build_and_register()
+    return _loaded
+
+
+def _build_and_register() -> bool:
     if os.environ.get("GOFLOCK_NATIVE", "1") == "0":
+        warnings.warn(f"goflock_jax.native: GOFLOCK_NATIVE=0; {_FALLBACK}", stacklevel=4)
         return False
     compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
     if compiler is None:
         warnings.warn(
-            "goflock_jax.native: no C++ compiler found (set CXX); the planner runs in pure JAX "
-            "(same results, slower)",
-            stacklevel=3,
+            f"goflock_jax.native: no C++ compiler found (set CXX); {_FALLBACK}", stacklevel=4
         )
         return False
     try:
@@ -97,11 +159,7 @@ def _load() -> bool:
             capsule = jax.ffi.pycapsule(getattr(handle, symbol))
             jax.ffi.register_ffi_target(target, capsule, platform="cpu")
     except Exception as err:  # any build or load failure: fall back, say why
-        warnings.warn(
-            f"goflock_jax.native: kernel unavailable ({err}); the planner runs in pure JAX "
-            "(same results, slower)",
-            stacklevel=3,
-        )
+        warnings.warn(f"goflock_jax.native: kernel unavailable ({err}); {_FALLBACK}", stacklevel=4)
         return False
     return True
 

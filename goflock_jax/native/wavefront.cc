@@ -59,6 +59,13 @@ bool batched_grid(const Buf& buf, Batched* out) {
 }
 
 #define GF_INLINE inline __attribute__((always_inline))
+// Several instruction sets in one library (the loader picks the best one): only where the
+// loader passes GOFLOCK_TARGET_CLONES (x86-64 ELF; elsewhere GCC/Clang reject the attribute).
+#ifdef GOFLOCK_TARGET_CLONES
+#define GF_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define GF_CLONES
+#endif
 
 // Minimum and maximum by value (std::min's references kept GCC from vectorising the loops);
 // the same result as jnp.minimum / jnp.maximum for the non-NaN values that occur.
@@ -238,8 +245,8 @@ GF_INLINE bool bellman(float* __restrict d, const float* __restrict seed, const 
   return changed == 0;
 }
 
-// One batch element. Compiled for several instruction sets; the loader picks the best one.
-__attribute__((target_clones("avx512f", "avx2", "default"))) void solve(
+// One batch element. Compiled for several instruction sets on x86-64 (GF_CLONES).
+GF_CLONES void solve(
     const bool* fr, const float* seed, const float* init, bool check_init, int32_t max_rounds,
     const Grid& g, float* d, bool* converged, int32_t* rounds) {
   thread_local Scratch s;

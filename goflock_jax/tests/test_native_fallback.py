@@ -1,0 +1,122 @@
+"""The native kernels' loader: the pure-JAX fallback (no compiler, GOFLOCK_NATIVE=0, a compiler
+that hangs) with its warning, the flags per architecture, the cache key, a thread-safe first
+load. Each case runs in a fresh process (the loader runs once per process)."""
+
+import os
+import shutil
+import stat
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from goflock_jax import native
+
+# A 6 x 6 x 3 all-free grid: the far corner is 2 cube diagonals + 3 face diagonals from (0,0,0).
+FAR_CORNER = 2 * np.sqrt(3) + 3 * np.sqrt(2)
+PLAN = (
+    "import jax.numpy as jnp; from goflock_jax import grid_astar as ga, native; "
+    "d = ga.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
+    "native.available(); print(native.available(), float(d[5, 5, 2]))"
+)
+COMPILER = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+needs_compiler = pytest.mark.skipif(COMPILER is None, reason="no C++ compiler")
+
+
+def _plan(env) -> tuple[bool, float, str]:
+    out = subprocess.run([sys.executable, "-c", PLAN], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    flag, value = out.stdout.split()
+    return flag == "True", float(value), out.stderr
+
+
+def _script(path, body: str) -> str:
+    path.write_text("#!/bin/sh\n" + body + "\n")
+    path.chmod(path.stat().st_mode | stat.S_IEXEC)
+    return str(path)
+
+
+def _env(tmp_path, **extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("CXX", "GOFLOCK_NATIVE")}
+    env["GOFLOCK_NATIVE_CACHE"] = str(tmp_path / "cache")
+    env["PYTHONPATH"] = os.pathsep.join(sys.path)
+    return env | extra
+
+
+def test_no_compiler_on_path_falls_back_with_a_warning(tmp_path):
+    """CXX unset and a PATH without c++/g++: pure JAX, the exact distance, one warning."""
+    empty = tmp_path / "bin"
+    empty.mkdir()
+    used, value, err = _plan(_env(tmp_path, PATH=str(empty)))
+    assert not used
+    assert abs(value - FAR_CORNER) < 1e-5
+    assert err.count("no C++ compiler found") == 1
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.so"))
+
+
+def test_native_off_warns_once(tmp_path):
+    used, value, err = _plan(_env(tmp_path, GOFLOCK_NATIVE="0"))
+    assert not used
+    assert abs(value - FAR_CORNER) < 1e-5
+    assert err.count("GOFLOCK_NATIVE=0") == 1
+
+
+def test_a_compiler_that_hangs_times_out_and_falls_back(tmp_path):
+    hang = _script(tmp_path / "slow-c++", "sleep 60")
+    used, value, err = _plan(_env(tmp_path, CXX=hang, GOFLOCK_NATIVE_TIMEOUT="1"))
+    assert not used
+    assert abs(value - FAR_CORNER) < 1e-5
+    assert "did not finish within 1 s" in err and "pure JAX" in err
+
+
+def test_target_clones_only_on_x86_64_linux():
+    assert "-DGOFLOCK_TARGET_CLONES" in native.build_flags("x86_64", "linux")
+    for machine, system in (("aarch64", "linux"), ("arm64", "darwin"), ("x86_64", "darwin")):
+        flags = native.build_flags(machine, system)
+        assert flags == native.FLAGS, (machine, system)
+
+
+@needs_compiler
+def test_source_builds_without_target_clones(tmp_path):
+    """The flags of a non-x86 machine (no target_clones) compile here too."""
+    import jax
+
+    flags = native.build_flags("aarch64", "linux")
+    cmd = [COMPILER, *flags, "-isystem", jax.ffi.include_dir(), str(native.SOURCE)]
+    done = subprocess.run([*cmd, "-o", str(tmp_path / "lib.so")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+@needs_compiler
+def test_cache_key_includes_the_compiler_version(tmp_path, monkeypatch):
+    """Two compilers that differ only in their --version line get two libraries."""
+    monkeypatch.setenv("GOFLOCK_NATIVE_CACHE", str(tmp_path / "cache"))
+    libs = set()
+    for version in ("c++ (fake) 1.0", "c++ (fake) 2.0"):
+        wrapper = tmp_path / f"cxx-{version[-3:]}"
+        body = f'if [ "$1" = --version ]; then echo "{version}"; exit 0; fi\nexec {COMPILER} "$@"'
+        libs.add(native._build(_script(wrapper, body)))
+    assert len(libs) == 2 and all(p.exists() for p in libs)
+    again = native._build(str(tmp_path / "cxx-1.0"))
+    assert again in libs  # the same compiler finds its library in the cache
+
+
+@needs_compiler
+def test_first_load_is_thread_safe(tmp_path):
+    """Eight threads asking for the kernels at once in a fresh process: one build, all True."""
+    code = (
+        "import threading, time; from goflock_jax import native\n"
+        "calls = []; build = native._build\n"
+        "def counted(c):\n"
+        "    calls.append(c); time.sleep(0.5); return build(c)\n"
+        "native._build = counted\n"
+        "out = []\n"
+        "ts = [threading.Thread(target=lambda: out.append(native._load())) for _ in range(8)]\n"
+        "[t.start() for t in ts]; [t.join() for t in ts]\n"
+        "print(len(calls), all(out), len(out))\n"
+    )
+    env = _env(tmp_path)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "True", "8"]
