@@ -10,6 +10,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from goflock_jax import use_all_cores
+from goflock_jax.extras import MissingExtra
 from goflock_jax.params import (
     CONTROLLERS,
     DYNAMICS,
@@ -237,7 +239,7 @@ def tune_main(args) -> int:
 
     try:
         settings, initial, out, holdout_seed = tune_from_args(args)
-    except ValueError as err:
+    except (ValueError, MissingExtra) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     result = tune_lib.tune(
@@ -264,6 +266,7 @@ def tune_main(args) -> int:
 
 
 def main(argv=None) -> int:
+    use_all_cores()  # one CPU device per core, so studies shard over every core
     args = build_parser().parse_args(argv)
     if args.command == "tune":
         return tune_main(args)
@@ -278,7 +281,7 @@ def main(argv=None) -> int:
         study = study_from_args(args)
         t0 = time.perf_counter()
         summary = run_study(study, args.out, resume=args.resume, progress=not args.quiet)
-    except ValueError as err:
+    except (ValueError, MissingExtra) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     if not summary:  # a worker process of a multi-process run: process 0 reports

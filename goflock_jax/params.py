@@ -281,6 +281,10 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
         value = getattr(cfg, name)
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
             raise ValueError(f"Config.{name} = {value!r} must be an integer in [0, inf)")
+    if cfg.dynamics != "point":  # the rigid-body drones need MuJoCo (a clear MissingExtra)
+        from goflock_jax.extras import require
+
+        require("mujoco.mjx", "mjx")
     return cfg
 
 

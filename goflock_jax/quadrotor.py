@@ -31,11 +31,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import mjx
 
+from goflock_jax.extras import require
 from goflock_jax.types import pytree_dataclass, replace
+
+mujoco = require("mujoco", "mjx")
+mjx = require("mujoco.mjx", "mjx")
 
 ASSET_PATH = Path(__file__).parent / "assets" / "quadrotor.xml"
 KINDS = ("quadrotor", "mjx")

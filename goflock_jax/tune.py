@@ -64,6 +64,7 @@ from tqdm.auto import tqdm
 
 from goflock_jax import world as world_lib
 from goflock_jax.apf import safe_norm
+from goflock_jax.extras import require
 from goflock_jax.params import Config, make_params, params_to_dict, validate_config
 from goflock_jax.sim import initial_perception, rollout, rollout_scan
 from goflock_jax.types import PARAM_DEFAULTS, Params, Trajectory, World, pytree_dataclass
@@ -296,6 +297,8 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
             f"--temperature {s.temperature!r} must be > 0 for --method grad (the exact form, "
             "temperature 0, has zero or undefined gradients at its thresholds)"
         )
+    if s.method in ES_METHODS:
+        require("evosax", "tune")
     if s.method in ES_METHODS and not (isinstance(s.popsize, int) and s.popsize >= 2):
         raise ValueError(f"--popsize {s.popsize!r} must be an integer in [2, inf)")
     if s.method == "openes" and s.popsize % 2:
@@ -482,7 +485,7 @@ def _tune_grad(settings, cfg, initial, train, progress, log_path, t0):
 
 def make_strategy(method: str, popsize: int, n_dims: int, sigma: float, lr: float = 0.05):
     """(evosax strategy, its params) for an ES method name."""
-    from evosax import algorithms as ea
+    ea = require("evosax.algorithms", "tune")
 
     dummy = jnp.zeros(n_dims, jnp.float32)
     if method == "cmaes":

@@ -93,9 +93,13 @@ def run_sweep(name: str, args, studies: dict[str, Study], argv=None) -> dict:
 
 
 def main_guard(fn, argv=None) -> int:
+    from goflock_jax import use_all_cores
+    from goflock_jax.extras import MissingExtra
+
+    use_all_cores()  # as the goflock command: one CPU device per core
     try:
         fn(argv)
-    except ValueError as err:
+    except (ValueError, MissingExtra) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
