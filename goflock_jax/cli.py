@@ -21,6 +21,7 @@ from goflock_jax.params import (
     config_field_names,
     load_params,
     make_params,
+    nested_config_value,
     params_to_dict,
 )
 from goflock_jax.types import PARAM_DEFAULTS
@@ -30,11 +31,16 @@ DEFAULT_OUT = "results/run"
 
 def _split_settings(items: dict) -> tuple[dict, dict]:
     """Sort FIELD → value pairs into Params and Config overrides; unknown names are errors."""
-    params, config = {}, {}
+    params, config, groups = {}, {}, {}
     cfg_fields = set(config_field_names())
     for name, value in items.items():
+        head, dot, sub = name.partition(".")
         if name in PARAM_DEFAULTS:
             params[name] = value
+        elif dot and head in cfg_fields:  # a field of a group of settings: camera.width
+            groups.setdefault(head, {})[sub] = value
+        elif name in cfg_fields and isinstance(value, dict):  # a TOML table [config.camera]
+            groups.setdefault(name, {}).update(value)
         elif name in cfg_fields:
             config[name] = coerce_config_value(name, value)
         else:
@@ -42,6 +48,8 @@ def _split_settings(items: dict) -> tuple[dict, dict]:
                 f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; "
                 f"Config fields: {sorted(cfg_fields)}"
             )
+    for name, overrides in groups.items():
+        config[name] = nested_config_value(name, overrides)
     return params, config
 
 

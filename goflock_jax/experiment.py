@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from goflock_jax import metrics, parallel
 from goflock_jax import world as world_lib
+from goflock_jax.checks import check_delta, check_grid
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
 from goflock_jax.types import Params, World
 
@@ -115,20 +116,24 @@ class ScenarioSource:
         return world, f"{study.scenario}:{s}"
 
 
-def check_grid(cfg: Config, world: World, name: str) -> None:
-    need = world_lib.grid_shape_for_bounds(np.asarray(world.bounds), cfg.grid_cell)
-    if any(n > g for n, g in zip(need, cfg.grid_shape, strict=True)):
-        raise ValueError(
-            f"Config.grid_shape = {cfg.grid_shape} at grid_cell = {cfg.grid_cell} m does not "
-            f"cover world {name} (needs at least {need}); raise grid_shape or grid_cell"
-        )
+def undefined_metrics(world: World) -> set[str]:
+    """Metrics a world cannot have: min_interagent with one drone, min_obstacle without
+    obstacles (written as empty cells, summarised as n/a; never a placeholder number)."""
+    out = set()
+    if np.shape(world.starts)[0] < 2:
+        out.add("min_interagent")
+    if not any(np.any(np.asarray(m)) for m in (world.box_mask, world.cyl_mask, world.ell_mask)):
+        out.add("min_obstacle")
+    return out
 
 
-def _row(controller: str, run: int, name: str, m: dict) -> dict:
+def _row(controller: str, run: int, name: str, m: dict, undefined=frozenset()) -> dict:
     row = {"controller": controller, "run": run, "world": name}
     for key in RUN_FIELDS[3:]:
         value = m[key]
         row[key] = bool(value) if value.dtype == bool else float(value)
+    for key in undefined:
+        row[key] = ""
     return row
 
 
@@ -144,7 +149,8 @@ def read_runs(path: Path) -> dict[str, np.ndarray]:
     for name in RUN_FIELDS[3:]:
         text = cols[name]
         is_flag = len(text) and text[0] in ("True", "False")
-        cols[name] = text == "True" if is_flag else text.astype(np.float64)
+        # an empty cell: a metric the run cannot have (undefined_metrics)
+        cols[name] = text == "True" if is_flag else np.where(text == "", "nan", text).astype(float)
     cols["run"] = cols["run"].astype(np.int64)
     return cols
 
@@ -168,6 +174,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     """
     validate_params(study.params)
     validate_config(study.cfg)
+    check_delta(study.params, study.cfg)
     for c in study.controllers:
         validate_config(dataclasses.replace(study.cfg, controller=c))
     if study.runs < 1 or study.chunk < 1:
@@ -253,6 +260,8 @@ def _write_csv(path: Path, cols: dict) -> None:
 def _csv_text(value) -> str:
     if isinstance(value, bool | np.bool_):
         return str(bool(value))
+    if isinstance(value, float | np.floating) and np.isnan(value):
+        return ""  # an undefined metric, as first written
     if isinstance(value, float | np.floating):
         return repr(float(value))
     return str(value)
@@ -284,7 +293,8 @@ def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, ids: list[int]
     m["planner_converged"] = np.asarray(traj.planner_converged)
     rows, trajs = [], {}
     for i, (run, name) in enumerate(zip(ids, names, strict=True)):
-        rows.append(_row(cfg.controller, run, name, {k: v[i] for k, v in m.items()}))
+        values = {k: v[i] for k, v in m.items()}
+        rows.append(_row(cfg.controller, run, name, values, undefined_metrics(worlds[i])))
         if run < FIGURE_RUNS:  # only these trajectories leave the device
             trajs[run] = {
                 "pos": np.asarray(traj.pos[i]), "vel": np.asarray(traj.vel[i]),

@@ -295,8 +295,42 @@ def config_field_names() -> list[str]:
 def coerce_config_value(name: str, text):
     """Parse a ``--set FIELD=VALUE`` string (or TOML value) into the type of Config.<name>."""
     field = {f.name: f for f in dataclasses.fields(Config)}[name]
+    if dataclasses.is_dataclass(field.default):
+        if isinstance(text, dict):  # a TOML table, e.g. [config.camera]
+            return nested_config_value(name, text)
+        sub = [f.name for f in dataclasses.fields(field.default)]
+        raise ValueError(
+            f"Config.{name} is a group of settings: set its fields as {name}.FIELD=VALUE "
+            f"(fields: {sub})"
+        )
+    return _coerce(f"Config.{name}", field, text)
+
+
+def nested_config_value(name: str, overrides: dict):
+    """Config.<name>, a group of settings (a dataclass such as ``camera``), with its FIELD →
+    value overrides (``--set camera.width=96``); each value parsed as that field's type."""
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    groups = [k for k, f in fields.items() if dataclasses.is_dataclass(f.default)]
+    if name not in groups:
+        first = next(iter(overrides), "FIELD")
+        raise ValueError(f"{name}.{first}: Config.{name} is not a group of settings ({groups})")
+    default = fields[name].default
+    sub = {f.name: f for f in dataclasses.fields(default)}
+    values = {}
+    for key, text in overrides.items():
+        if key not in sub:
+            raise ValueError(
+                f"unknown field {name}.{key}; {type(default).__name__} fields: {list(sub)}"
+            )
+        values[key] = _coerce(f"Config.{name}.{key}", sub[key], text)
+    return dataclasses.replace(default, **values)  # the group's own checks run here
+
+
+def _coerce(label: str, field: dataclasses.Field, text):
     default = field.default
     try:
+        if "None" in str(field.type) and str(text).lower() == "none":
+            return None
         if isinstance(default, bool):
             if isinstance(text, bool):
                 return text
@@ -317,6 +351,4 @@ def coerce_config_value(name: str, text):
             return tuple(int(p) for p in parts)
         return str(text)
     except (TypeError, ValueError):
-        raise ValueError(
-            f"Config.{name}: cannot read {text!r} as {type(default).__name__}"
-        ) from None
+        raise ValueError(f"{label}: cannot read {text!r} as {type(default).__name__}") from None

@@ -23,10 +23,12 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from goflock_jax import apf, perception
 from goflock_jax import world as world_lib
 from goflock_jax.apf import safe_norm
+from goflock_jax.checks import check_keys, check_rollout
 from goflock_jax.dynamics import make_dynamics
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, Trajectory, World, pytree_dataclass, replace
@@ -57,10 +59,10 @@ class _Record:
 
 
 def min_pairwise_distance(pos: jax.Array) -> jax.Array:
-    """Smallest distance between two rows of pos f32[M,3] (large when M = 1)."""
+    """Smallest distance between two rows of pos f32[M,3] (+inf when M = 1: no pair)."""
     m = pos.shape[0]
     d = safe_norm(pos[:, None, :] - pos[None, :, :])
-    return jnp.min(jnp.where(jnp.eye(m, dtype=bool), 1e6, d))
+    return jnp.min(jnp.where(jnp.eye(m, dtype=bool), jnp.inf, d))
 
 
 def min_obstacle_distance(world: World, pos: jax.Array) -> jax.Array:
@@ -177,7 +179,9 @@ def rollout(
     params: Params (scalar leaves); world: World of one scenario; key: PRNG key for noise;
     perception_state: optional precomputed `initial_perception` (built here when None).
     Returns a Trajectory of T = n_periods × perception_period ticks.
+    Concrete inputs are checked first (`checks.check_rollout`: a ValueError naming the field).
     """
+    check_rollout(params, cfg, world)
     carry0 = _initial_carry(params, cfg, world, key, perception_state)
     n_periods = _n_periods(cfg)
     _, record_shape = jax.eval_shape(lambda: _period(params, cfg, world, key, 0, carry0))
@@ -218,7 +222,9 @@ def rollout_scan(
 ) -> Trajectory:
     """Same simulation as `rollout` over the full time limit, with ``lax.scan`` (differentiable
     in params; each period is rematerialised on the backward pass by ``jax.checkpoint``).
-    perception_state: optional precomputed `initial_perception` (built here when None)."""
+    perception_state: optional precomputed `initial_perception` (built here when None).
+    Concrete inputs are checked first, as in `rollout`."""
+    check_rollout(params, cfg, world)
     carry0 = _initial_carry(params, cfg, world, key, perception_state)
     fixed = cfg.perception in STATIC_PERCEPTION_STATE
     pstate = carry0.perception
@@ -248,16 +254,25 @@ def over_scenarios(cfg: Config, fn, *xs):
     return jax.vmap(fn)(*xs)
 
 
-@partial(jax.jit, static_argnames=("cfg", "batched_params"))
 def batch_rollout(
     params: Params, cfg: Config, worlds: World, keys: jax.Array, batched_params: bool = False
 ) -> Trajectory:
     """Run a batch of scenarios: worlds and keys stacked on a leading axis of size B; params
-    shared (scalar leaves) or, with ``batched_params=True``, one set per scenario."""
+    shared (scalar leaves) or, with ``batched_params=True``, one set per scenario. Concrete
+    inputs are checked before the (cached) compile, as in `rollout`."""
+    check_rollout(params, cfg, worlds, batched=True, batched_params=batched_params)
+    check_keys(keys, np.shape(worlds.starts)[0])
+    return _batch_rollout(params, cfg, worlds, keys, batched_params)
+
+
+@partial(jax.jit, static_argnames=("cfg", "batched_params"))
+def _batch_rollout(params, cfg, worlds, keys, batched_params):
     if batched_params:
         return over_scenarios(cfg, lambda p, w, k: rollout(p, cfg, w, k), params, worlds, keys)
     return over_scenarios(cfg, lambda w, k: rollout(params, cfg, w, k), worlds, keys)
 
+
+batch_rollout._cache_size = _batch_rollout._cache_size  # compiles so far (one per cfg, shape)
 
 __all__ = [
     "Percept", "batch_rollout", "initial_perception", "over_scenarios", "rollout", "rollout_scan",

@@ -64,6 +64,7 @@ from tqdm.auto import tqdm
 
 from goflock_jax import world as world_lib
 from goflock_jax.apf import safe_norm
+from goflock_jax.checks import check_params
 from goflock_jax.extras import require
 from goflock_jax.params import Config, make_params, params_to_dict, validate_config
 from goflock_jax.sim import initial_perception, rollout, rollout_scan
@@ -166,6 +167,9 @@ def scenario_losses(
     "while": `rollout` (forward only, stops when every scenario has ended).
     maps: the batch's `initial_perception` states (see `precompute_maps`), or None.
     """
+    if form not in ("scan", "while"):
+        raise ValueError(f"form {form!r}; allowed: ['scan', 'while']")
+    check_params(params, cfg)
     run = {"scan": rollout_scan, "while": rollout}[form]
 
     def one(w, k, mp):
@@ -205,7 +209,9 @@ class GainSpace:
         return Params(**values)
 
     def from_params(self, params: Params) -> jax.Array:
-        """Inverse of `to_params` (the base's β must be in (0, τ) when β is tuned)."""
+        """Inverse of `to_params` on its range: a gain of 0 (allowed for φn, φo) maps to
+        z = -_Z_CLIP, exp(-12) ≈ 6e-6, the smallest value exp(z) takes here; β/τ outside
+        [1e-5, 1 - 1e-5] to the nearest end."""
         out = []
         for name in self.tuned:
             if name == "beta":
@@ -213,7 +219,8 @@ class GainSpace:
                 r = min(max(r, 1e-5), 1.0 - 1e-5)
                 out.append(math.log(r / (1.0 - r)))
             else:
-                out.append(math.log(float(getattr(params, name))))
+                value = float(getattr(params, name))
+                out.append(math.log(value) if value > math.exp(-_Z_CLIP) else -_Z_CLIP)
         return jnp.asarray(out, jnp.float32)
 
 
@@ -363,6 +370,7 @@ def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[Wo
 
 def precompute_maps(params: Params, cfg: Config, worlds: World, keys, chunk: int = 8):
     """`initial_perception` of every scenario (known map: depends on the world and δ only)."""
+    check_params(params, cfg)
     fn = jax.jit(jax.vmap(lambda w, k: initial_perception(params, cfg, w, k)))
     n = keys.shape[0]
     parts = []
@@ -422,6 +430,7 @@ def tune(
     validate_settings(settings)
     initial = make_params() if initial is None else initial
     cfg = tuning_config(settings) if cfg is None else validate_config(cfg)
+    check_params(initial, cfg)
     t0 = time.perf_counter()
     if train is None:
         train = build_scenarios(
@@ -558,6 +567,10 @@ def evaluate_objective(
     from goflock_jax.metrics import mean_std_ci
 
     cfg = tuning_config(settings, exact=True)
+    if not params_by_name:
+        raise ValueError("evaluate_objective: name at least one gains set")
+    for params in params_by_name.values():
+        check_params(params, cfg)
     first = next(iter(params_by_name.values()))
     scen = build_scenarios(first, cfg, settings.scenario, n, seed, settings.n_agents)
     fn = jax.jit(
@@ -597,7 +610,11 @@ def log_path_for(out: str | Path) -> Path:
 def settings_dict(s: TuneSettings) -> dict:
     d = dataclasses.asdict(s)
     d["tuned"] = list(s.tuned)
-    d["config"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.config}
+    d["config"] = {
+        k: list(v) if isinstance(v, tuple) else dataclasses.asdict(v)
+        if dataclasses.is_dataclass(v) else v
+        for k, v in s.config
+    }  # fmt: skip
     return d
 
 

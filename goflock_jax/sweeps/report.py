@@ -157,7 +157,7 @@ def read_rows(study_dir: Path) -> list[dict]:
                 if v in ("True", "False"):
                     out[k] = v == "True"
                 elif k not in ("controller", "world"):
-                    out[k] = float(v)
+                    out[k] = float(v) if v != "" else float("nan")  # "": undefined metric
             out["run"] = int(out["run"])
             rows.append(out)
     return rows
