@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
+import os
 import time
 from pathlib import Path
 
@@ -188,7 +190,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     process, n_processes = jax.process_index(), jax.process_count()
     out = Path(out_dir)
     mine = part_dir(out, process, n_processes)
-    mine.mkdir(parents=True, exist_ok=True)
+    check_writable(mine)
     runs_csv, study_json = mine / "runs.csv", out / "study.json"
     description = study.describe()
     if resume and study_json.exists():
@@ -198,11 +200,11 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     elif runs_csv.exists() and not resume:
         runs_csv.unlink()
     if process == 0:
-        study_json.write_text(json.dumps(description, indent=2) + "\n")
+        _write_atomic(study_json, json.dumps(description, indent=2) + "\n")
+    if resume:
+        repair_runs(runs_csv)
     existing = read_runs(runs_csv) if resume else {}
     done = set(zip(existing.get("controller", []), existing.get("run", []), strict=True))
-    if resume and existing:  # rewrite without a possibly torn last line
-        _write_csv(runs_csv, existing)
     figure_runs = _load_figure_runs(mine) if resume else {}
     my_runs = [r for r in range(source.n_total) if r % n_processes == process]
 
@@ -222,12 +224,12 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
                 t0 = time.perf_counter()
                 new_rows, trajs = _run_chunk(study, cfg, source, ids, n_devices)
                 timing.setdefault(controller, []).append(time.perf_counter() - t0)
-                writer.writerows(new_rows)
-                f.flush()
                 for run, traj in trajs.items():
                     figure_runs[(controller, run)] = traj
-                if trajs:
+                if trajs:  # before the rows: a run in runs.csv has its figure data saved
                     _save_figure_runs(mine, figure_runs)
+                writer.writerows(new_rows)
+                f.flush()
                 bar.update(len(ids))
     bar.close()
     if n_processes > 1:
@@ -244,17 +246,50 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
             for c, t in timing.items()
         }
         summary["devices"] = n_devices
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` and write a probe file in it, or raise a ValueError naming it (before
+    any flight)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--out {folder}: cannot write there ({err.strerror or err})") from None
+
+
+def repair_runs(path: Path) -> None:
+    """Cut a last line that was not completely written (the process was killed mid-write):
+    every complete row ends in a newline. A header cut short leaves an empty file."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        _write_atomic(path, data[: data.rfind(b"\n") + 1])
+    header = path.read_text().split("\n", 1)[0].strip()
+    if header and header.split(",") != RUN_FIELDS:
+        raise ValueError(f"--resume: {path} has the header {header!r}, not {RUN_FIELDS}")
+
+
+def _write_atomic(path: Path, data: str | bytes) -> None:
+    """Write a file whole or not at all (a temporary file renamed over it)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
 
 
 def _write_csv(path: Path, cols: dict) -> None:
     n = len(cols.get("run", []))
-    with path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(RUN_FIELDS)
-        for i in range(n):
-            writer.writerow([_csv_text(cols[k][i]) for k in RUN_FIELDS])
+    buf = io.StringIO(newline="")
+    writer = csv.writer(buf)
+    writer.writerow(RUN_FIELDS)
+    for i in range(n):
+        writer.writerow([_csv_text(cols[k][i]) for k in RUN_FIELDS])
+    _write_atomic(path, buf.getvalue())
 
 
 def _csv_text(value) -> str:
@@ -310,8 +345,10 @@ def _save_figure_runs(out: Path, figure_runs: dict) -> None:
         for k in ("pos", "vel", "active"):
             arrays[f"{tag}|{k}"] = t[k]
         worlds[tag] = t["world"]
-    np.savez_compressed(out / "figure_runs.npz", **arrays)
-    (out / "figure_worlds.json").write_text(json.dumps(worlds))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _write_atomic(out / "figure_runs.npz", buf.getvalue())  # first: every listed run is in it
+    _write_atomic(out / "figure_worlds.json", json.dumps(worlds))
 
 
 def _load_figure_runs(out: Path) -> dict:
@@ -334,7 +371,7 @@ def write_outputs(study: Study, out: Path, cols: dict, figure_runs: dict) -> dic
     for controller in study.controllers:
         mask = cols["controller"] == controller if cols else np.zeros(0, bool)
         summary[controller] = metrics.summarise(_select(cols, mask) if cols else {})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if figure_runs:
         from goflock_jax import plots
 

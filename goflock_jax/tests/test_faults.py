@@ -1,0 +1,145 @@
+"""Faults: a study killed at random moments resumes to the uninterrupted runs.csv; a runs.csv cut
+mid-write is repaired on --resume; an output folder that cannot be written is refused before
+any flight."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from goflock_jax import cli, experiment, parallel
+from goflock_jax import world as world_lib
+
+TINY = ["--set", "t_max=2", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
+        "--set", "path_steps=24", "--quiet"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def world_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("w") / "tiny.json"
+    w = world_lib.make_world(
+        boxes=[{"center": [12.0, 0.3, 0.0], "size": [1.0, 4.0, 100.0], "yaw": 0.0}],
+        bounds=[[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]],
+        starts=[[3.0, -2.0, 3.0], [3.0, 1.0, 3.0], [5.5, 0.0, 3.0]],
+        goal=[21.0, 0.0, 3.0],
+    )
+    world_lib.save_world(w, path)
+    return str(path)
+
+
+def _args(world_file, out, runs=4, chunk=2):
+    return ["run", "--world", world_file, "--runs", str(runs), "--chunk", str(chunk),
+            "--set", "pos_noise_std=0.1", "--out", str(out), *TINY]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def reference(world_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    assert cli.main(_args(world_file, out)) == 0
+    return (out / "runs.csv").read_bytes()
+
+
+def _cut(data: bytes, where: str) -> bytes:
+    lines = data.split(b"\n")
+    if where == "last field":  # "True\r" of the last row -> "Tr"
+        return b"\n".join(lines[:-2]) + b"\n" + lines[-2][:-3]
+    if where == "mid-row":  # the second row cut in its middle
+        return b"\n".join(lines[:2]) + b"\n" + lines[2][: len(lines[2]) // 2]
+    if where == "the header":
+        return lines[0][:13]
+    raise ValueError(where)
+
+
+@pytest.mark.parametrize("where", ["last field", "mid-row", "the header"])
+def test_a_row_cut_mid_write_is_repaired_on_resume(world_file, reference, tmp_path, where):
+    """A row cut in its last field has the right number of fields: only the missing newline
+    tells that it is incomplete. --resume drops it, reruns it, and the file is
+    byte for byte the uninterrupted one."""
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "runs.csv").write_bytes(_cut(reference, where))
+    assert cli.main(_args(world_file, out) + ["--resume"]) == 0
+    assert (out / "runs.csv").read_bytes() == reference
+
+
+def test_an_unwritable_output_folder_is_refused_before_any_flight(
+    world_file, tmp_path, monkeypatch, capsys
+):
+    def boom(*args, **kwargs):
+        raise AssertionError("a flight started")
+
+    monkeypatch.setattr(parallel, "chunk_runner", boom)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert cli.main(_args(world_file, blocker / "out")) == 2
+    err = capsys.readouterr().err
+    assert f"--out {blocker / 'out'}: cannot write there" in err
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert cli.main(_args(world_file, locked)) == 2
+        assert "cannot write there" in capsys.readouterr().err
+
+
+def _command(world_file, out, resume):
+    args = _args(world_file, out, runs=6, chunk=1) + (["--resume"] if resume else [])
+    return [sys.executable, "-m", "goflock_jax.cli", *args]
+
+
+def _complete_rows(path) -> dict:
+    experiment.repair_runs(path)
+    cols = experiment.read_runs(path)
+    return {int(r): i for i, r in enumerate(cols.get("run", []))}, cols
+
+
+@pytest.mark.slow  # 22 fresh interpreters (compiles cached on disk): ~3-5 min on 2 cores
+def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file, tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    env |= {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}  # fmt: skip
+    ref_out, out = tmp_path / "ref", tmp_path / "killed"
+    subprocess.run(_command(world_file, ref_out, False), env=env, check=True)  # fills the cache
+    t0 = time.perf_counter()
+    subprocess.run(_command(world_file, ref_out, False), env=env, check=True)
+    duration = time.perf_counter() - t0
+    reference = (ref_out / "runs.csv").read_bytes()
+    ref_cols = experiment.read_runs(ref_out / "runs.csv")
+
+    rng = np.random.default_rng(20)
+    record = {"kills": 0, "rows_at_kill": [], "torn_lines": 0, "duration_s": round(duration, 1)}
+    for k in range(20):
+        proc = subprocess.Popen(_command(world_file, out, k > 0), env=env)
+        delay = rng.uniform(0.2, duration)
+        try:
+            proc.wait(timeout=delay)  # finished before its kill moment
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGKILL if k % 2 else signal.SIGTERM)
+            proc.wait()
+            record["kills"] += 1
+        path = out / "runs.csv"
+        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+            record["torn_lines"] += 1
+        rows, cols = _complete_rows(path) if path.exists() else ({}, {})
+        record["rows_at_kill"].append(len(rows))
+        for run, i in rows.items():  # every row kept is the uninterrupted run's
+            for name in experiment.RUN_FIELDS:
+                a, b = cols[name][i], ref_cols[name][run]
+                assert a == b or (a != a and b != b), (k, run, name)
+    done = subprocess.run(_command(world_file, out, True), env=env, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    assert (out / "runs.csv").read_bytes() == reference
+    summary = json.loads((out / "summary.json").read_text())
+    ref_summary = json.loads((ref_out / "summary.json").read_text())
+    for s in (summary, ref_summary):
+        s.pop("timing_s", None), s.pop("devices", None)
+    assert summary == ref_summary
+    print(json.dumps(record))
+    if os.environ.get("GOFLOCK_FAULTS_JSON"):
+        with open(os.environ["GOFLOCK_FAULTS_JSON"], "w") as f:
+            json.dump(record | {"runs": 6, "chunk": 1, "identical": True}, f, indent=2)
