@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The project's tests, as CI runs them (each part's wall time is printed at the end):
+#   1. lint and format check;
+#   2. the default suite (native kernels when a C++ compiler is found);
+#   3. the pure-JAX path (GOFLOCK_NATIVE=0: what runs without a compiler and on a GPU): the
+#      perception, planner, occupancy, native-fallback and simulation tests again;
+#   4. the slow tests (-m slow).
+# Extra arguments go to every pytest call (e.g. -x).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+times=()
+part() {  # part NAME COMMAND...: run it, record its wall time
+    local name=$1 start=$SECONDS
+    shift
+    echo "== $name"
+    "$@"
+    times+=("$name: $((SECONDS - start)) s")
+}
+part "lint" bash -c "ruff check . && ruff format --check ."
+part "default suite" python -m pytest -q "$@"
+part "pure JAX (GOFLOCK_NATIVE=0)" env GOFLOCK_NATIVE=0 python -m pytest -q "$@" \
+    goflock_jax/tests/test_depth_perception.py goflock_jax/tests/test_grid_astar.py \
+    goflock_jax/tests/test_occupancy.py goflock_jax/tests/test_native_fallback.py \
+    goflock_jax/tests/test_sim.py
+part "slow" python -m pytest -q -m slow "$@"
+printf '%s\n' "${times[@]}"
