@@ -64,6 +64,14 @@ def _is_number(x) -> bool:
     return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)
 
 
+def _finite32(x) -> bool:
+    """A number that float32 holds as a finite value (an int beyond float range is not)."""
+    try:
+        return abs(float(x)) <= float(np.finfo(np.float32).max)  # False for nan
+    except OverflowError:
+        return False
+
+
 def _numbers(value, n: int, field: str, kind: str = "finite") -> list[float]:
     """``value`` as ``n`` floats; ``kind`` is 'finite' or 'positive'. Raises naming ``field``."""
     msg = f"{field} must be {n} {kind} numbers, got {value!r}"
@@ -71,11 +79,9 @@ def _numbers(value, n: int, field: str, kind: str = "finite") -> list[float]:
         value = np.asarray(value).tolist()
     if not isinstance(value, list | tuple) or len(value) != n:
         raise ValueError(msg)
-    if not all(_is_number(v) for v in value):
+    if not all(_is_number(v) and _finite32(v) for v in value):
         raise ValueError(msg)
     out = [float(v) for v in value]
-    if not all(math.isfinite(v) for v in out):
-        raise ValueError(msg)
     if kind == "positive" and not all(v > 0 for v in out):
         raise ValueError(msg)
     return out
@@ -85,7 +91,7 @@ def _number(value, field: str, kind: str = "finite") -> float:
     msg = f"{field} must be a {kind} number, got {value!r}"
     if hasattr(value, "__array__") and np.ndim(value) == 0:
         value = np.asarray(value).item()
-    if not _is_number(value) or not math.isfinite(float(value)):
+    if not _is_number(value) or not _finite32(value):
         raise ValueError(msg)
     if kind == "positive" and not float(value) > 0:
         raise ValueError(msg)

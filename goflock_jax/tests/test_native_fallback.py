@@ -120,3 +120,36 @@ def test_first_load_is_thread_safe(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", "True", "8"]
+
+
+@needs_compiler
+@pytest.mark.slow  # two fresh processes compile a depth study each (~1-2 min on 2 cores)
+def test_depth_study_is_the_same_without_the_kernels(tmp_path):
+    """`goflock run --perception depth` with the kernels and with GOFLOCK_NATIVE=0: the same
+    runs.csv, byte for byte."""
+    from goflock_jax import world as world_lib
+
+    path = tmp_path / "wall.json"
+    world_lib.save_world(
+        world_lib.make_world(
+            boxes=[{"center": [8.0, 0.3, 0.0], "size": [1.0, 5.0, 100.0], "yaw": 0.2}],
+            bounds=[[0.0, -8.0, 0.0], [20.0, 8.0, 6.0]],
+            starts=[[2.0, -1.5, 3.0], [2.0, 1.5, 3.0], [3.5, 0.0, 3.0]], goal=[17.0, 0.0, 3.0],
+        ),
+        path,
+    )  # fmt: skip
+    csvs, errs = [], []
+    for native_on in ("1", "0"):
+        out = tmp_path / f"native-{native_on}"
+        cmd = [sys.executable, "-m", "goflock_jax.cli", "run", "--world", str(path),
+               "--perception", "depth", "--runs", "2", "--chunk", "2", "--quiet",
+               "--set", "t_max=4", "--set", "n_neighbours=2", "--set", "pos_noise_std=0.1",
+               "--out", str(out)]  # fmt: skip
+        env = _env(tmp_path, GOFLOCK_NATIVE=native_on)
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-2000:]
+        csvs.append((out / "runs.csv").read_text())
+        errs.append(done.stderr)
+    assert "pure JAX" not in errs[0] and "GOFLOCK_NATIVE=0" in errs[1]
+    assert csvs[0] == csvs[1]
+    assert csvs[0].count("\n") == 3  # the header and both runs
