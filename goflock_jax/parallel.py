@@ -1,10 +1,11 @@
 """Scale-out: one compiled chunk runner sharded over local devices, and multi-process runs.
 
-Local devices. On CPU, ``import goflock_jax`` asks XLA for one host device per core (see
-``goflock_jax/__init__.py``); a chunk of scenarios is split over them with ``jax.shard_map``, so
-each device runs ``rollout`` over its share (``sim.over_scenarios``) and stops as soon as *its*
-scenarios have ended. Every scenario's computation is independent of the others', so results
-equal a 1-device run bit for bit (tested).
+Local devices. On CPU, the ``goflock`` command asks XLA for one host device per core
+(``goflock_jax.use_all_cores``, which library users call themselves); a chunk of scenarios is
+split over them with ``jax.shard_map``, so each device runs ``rollout`` over its share
+(``sim.over_scenarios``) and stops as soon as *its* scenarios have ended. Every scenario's
+computation is independent of the others', so results equal a 1-device run bit for bit
+(tested).
 
 Across processes (hosts). ``jax.distributed.initialize`` (explicit coordinator, or the
 variables a scheduler such as SLURM sets) gives each process its index I of P; the study's

@@ -86,18 +86,60 @@ def test_an_unwritable_output_folder_is_refused_before_any_flight(
         assert "cannot write there" in capsys.readouterr().err
 
 
+RUNS = 24
+
+
 def _command(world_file, out, resume):
-    args = _args(world_file, out, runs=6, chunk=1) + (["--resume"] if resume else [])
+    args = _args(world_file, out, runs=RUNS, chunk=1) + (["--resume"] if resume else [])
     return [sys.executable, "-m", "goflock_jax.cli", *args]
 
 
-def _complete_rows(path) -> dict:
+def _lines(path) -> int:
+    return path.read_bytes().count(b"\n") if path.exists() else 0
+
+
+def _run_timed(cmd, env, path) -> tuple[float, float]:
+    """(seconds to the first row, seconds in all) of an uninterrupted run."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env)
+    first = None
+    while proc.poll() is None:
+        if first is None and _lines(path) >= 2:
+            first = time.perf_counter() - t0
+        time.sleep(0.02)
+    assert proc.returncode == 0
+    total = time.perf_counter() - t0
+    return first or total, total
+
+
+def _complete_rows(path) -> tuple[dict, dict]:
+    """({run: row index}, columns) of runs.csv after the repair --resume does."""
     experiment.repair_runs(path)
     cols = experiment.read_runs(path)
     return {int(r): i for i, r in enumerate(cols.get("run", []))}, cols
 
 
-@pytest.mark.slow  # 22 fresh interpreters (compiles cached on disk): ~3-5 min on 2 cores
+def _kill_at_random_moment(cmd, env, path, rng, startup_s, row_s) -> dict:
+    """Start the study and kill it (SIGKILL or SIGTERM) at a random moment: during start-up
+    and the first flight, or a random time after its next row was written."""
+    lines0 = _lines(path)
+    proc = subprocess.Popen(cmd, env=env)
+    t0 = time.perf_counter()
+    during_startup = rng.uniform() < 0.4
+    delay = rng.uniform(0.2, startup_s) if during_startup else rng.uniform(0.0, row_s)
+    armed = during_startup
+    while proc.poll() is None:
+        if not armed and _lines(path) > max(lines0, 1):
+            armed, t0 = True, time.perf_counter()
+        if armed and time.perf_counter() - t0 >= delay:
+            proc.send_signal(signal.SIGKILL if rng.uniform() < 0.5 else signal.SIGTERM)
+            proc.wait()
+            return {"killed": True, "startup": during_startup}
+        time.sleep(0.01)
+    return {"killed": False, "startup": during_startup}
+
+
+@pytest.mark.slow  # ~22 fresh interpreters (compiles cached on disk): ~4-6 min on 2 cores
 def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file, tmp_path):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     env |= {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
@@ -105,41 +147,49 @@ def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}  # fmt: skip
     ref_out, out = tmp_path / "ref", tmp_path / "killed"
     subprocess.run(_command(world_file, ref_out, False), env=env, check=True)  # fills the cache
-    t0 = time.perf_counter()
-    subprocess.run(_command(world_file, ref_out, False), env=env, check=True)
-    duration = time.perf_counter() - t0
+    (ref_out / "runs.csv").unlink()
+    first, total = _run_timed(_command(world_file, ref_out, False), env, ref_out / "runs.csv")
+    row_s = (total - first) / (RUNS - 1)
     reference = (ref_out / "runs.csv").read_bytes()
     ref_cols = experiment.read_runs(ref_out / "runs.csv")
 
     rng = np.random.default_rng(20)
-    record = {"kills": 0, "rows_at_kill": [], "torn_lines": 0, "duration_s": round(duration, 1)}
-    for k in range(20):
-        proc = subprocess.Popen(_command(world_file, out, k > 0), env=env)
-        delay = rng.uniform(0.2, duration)
-        try:
-            proc.wait(timeout=delay)  # finished before its kill moment
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGKILL if k % 2 else signal.SIGTERM)
-            proc.wait()
-            record["kills"] += 1
-        path = out / "runs.csv"
-        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
-            record["torn_lines"] += 1
+    path = out / "runs.csv"
+    record = {
+        "attempts": 0,
+        "kills": 0,
+        "kills_during_startup": 0,
+        "rows_after_each": [],
+        "torn_last_lines": 0,
+        "startup_s": round(first, 1),
+        "row_s": round(row_s, 2),
+    }
+    while record["kills"] < 20:
+        record["attempts"] += 1
+        cmd = _command(world_file, out, path.exists())
+        outcome = _kill_at_random_moment(cmd, env, path, rng, first, row_s)
+        record["kills"] += outcome["killed"]
+        record["kills_during_startup"] += outcome["killed"] and outcome["startup"]
+        if _lines(path) and not path.read_bytes().endswith(b"\n"):
+            record["torn_last_lines"] += 1
         rows, cols = _complete_rows(path) if path.exists() else ({}, {})
-        record["rows_at_kill"].append(len(rows))
+        record["rows_after_each"].append(len(rows))
         for run, i in rows.items():  # every row kept is the uninterrupted run's
             for name in experiment.RUN_FIELDS:
                 a, b = cols[name][i], ref_cols[name][run]
-                assert a == b or (a != a and b != b), (k, run, name)
+                assert a == b or (a != a and b != b), (run, name)
+        if not outcome["killed"]:  # it finished: start over, so every kill interrupts work
+            path.unlink()
     done = subprocess.run(_command(world_file, out, True), env=env, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
-    assert (out / "runs.csv").read_bytes() == reference
+    assert path.read_bytes() == reference
     summary = json.loads((out / "summary.json").read_text())
     ref_summary = json.loads((ref_out / "summary.json").read_text())
     for s in (summary, ref_summary):
         s.pop("timing_s", None), s.pop("devices", None)
     assert summary == ref_summary
+    assert max(record["rows_after_each"]) > 0  # kills interrupted flights, not only start-ups
     print(json.dumps(record))
     if os.environ.get("GOFLOCK_FAULTS_JSON"):
         with open(os.environ["GOFLOCK_FAULTS_JSON"], "w") as f:
-            json.dump(record | {"runs": 6, "chunk": 1, "identical": True}, f, indent=2)
+            json.dump(record | {"runs": RUNS, "chunk": 1, "identical": True}, f, indent=2)

@@ -61,7 +61,7 @@ def _free_port() -> int:
 @pytest.mark.slow  # two fresh interpreters compile the rollout again (~1-2 min on 2 cores)
 def test_two_processes_equal_one(world_files, one_device_csv, tmp_path):
     port = _free_port()
-    env = dict(os.environ, GOFLOCK_HOST_DEVICES="0", XLA_FLAGS="")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     procs = [
         subprocess.Popen(
             [
