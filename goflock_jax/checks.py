@@ -76,12 +76,10 @@ def check_world(cfg: Config, world: World, batched: bool) -> None:
             check_grid(cfg, w, f"[{i}]" if batched else "")
 
 
-def check_keys(keys, batch: int | None) -> None:
-    """A PRNG key (batch None) or ``batch`` stacked keys."""
-    shape = np.shape(keys)
-    lead = shape[:1] if batch is not None else ()
-    if batch is not None and lead != (batch,):
-        raise ValueError(f"keys has shape {shape}; expected {batch} keys (one per world)")
+def check_keys(keys, batch: int) -> None:
+    """``batch`` stacked PRNG keys, one per world."""
+    if np.shape(keys)[:1] != (batch,):
+        raise ValueError(f"keys has shape {np.shape(keys)}; expected {batch} keys (one per world)")
 
 
 def check_rollout(params: Params, cfg: Config, world: World, batched=False, batched_params=False):
