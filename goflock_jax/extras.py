@@ -21,6 +21,6 @@ def require(module: str, extra: str):
         return importlib.import_module(module)
     except ImportError as err:
         raise MissingExtra(
-            f"{EXTRAS[extra]} needs the Python package {module.split('.')[0]!r}, which is not "
-            f"installed: pip install 'goflock_jax[{extra}]'"
+            f"{EXTRAS[extra]} needs the Python module {getattr(err, 'name', None) or module!r}, "
+            f"which is not installed: pip install 'goflock_jax[{extra}]'"
         ) from err
