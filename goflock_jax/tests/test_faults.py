@@ -178,7 +178,7 @@ def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file
             for name in experiment.RUN_FIELDS:
                 a, b = cols[name][i], ref_cols[name][run]
                 assert a == b or (a != a and b != b), (run, name)
-        if not outcome["killed"]:  # it finished: start over, so every kill interrupts work
+        if len(rows) == RUNS:  # every flight done: start over, so every kill interrupts work
             path.unlink()
     done = subprocess.run(_command(world_file, out, True), env=env, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()[-2000:]
