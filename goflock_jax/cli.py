@@ -10,6 +10,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from goflock_jax import use_all_cores
+from goflock_jax.extras import MissingExtra
 from goflock_jax.params import (
     CONTROLLERS,
     DYNAMICS,
@@ -20,6 +22,7 @@ from goflock_jax.params import (
     config_field_names,
     load_params,
     make_params,
+    nested_config_value,
     params_to_dict,
 )
 from goflock_jax.types import PARAM_DEFAULTS
@@ -29,11 +32,16 @@ DEFAULT_OUT = "results/run"
 
 def _split_settings(items: dict) -> tuple[dict, dict]:
     """Sort FIELD → value pairs into Params and Config overrides; unknown names are errors."""
-    params, config = {}, {}
+    params, config, groups = {}, {}, {}
     cfg_fields = set(config_field_names())
     for name, value in items.items():
+        head, dot, sub = name.partition(".")
         if name in PARAM_DEFAULTS:
             params[name] = value
+        elif dot and head in cfg_fields:  # a field of a group of settings: camera.width
+            groups.setdefault(head, {})[sub] = value
+        elif name in cfg_fields and isinstance(value, dict):  # a TOML table [config.camera]
+            groups.setdefault(name, {}).update(value)
         elif name in cfg_fields:
             config[name] = coerce_config_value(name, value)
         elif name in REMOVED_CONFIG_FIELDS:
@@ -43,6 +51,8 @@ def _split_settings(items: dict) -> tuple[dict, dict]:
                 f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; "
                 f"Config fields: {sorted(cfg_fields)}"
             )
+    for name, overrides in groups.items():
+        config[name] = nested_config_value(name, overrides)
     return params, config
 
 
@@ -240,7 +250,7 @@ def tune_main(args) -> int:
 
     try:
         settings, initial, out, holdout_seed = tune_from_args(args)
-    except ValueError as err:
+    except (ValueError, MissingExtra) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     result = tune_lib.tune(
@@ -267,6 +277,7 @@ def tune_main(args) -> int:
 
 
 def main(argv=None) -> int:
+    use_all_cores()  # one CPU device per core, so studies shard over every core
     args = build_parser().parse_args(argv)
     if args.command == "tune":
         return tune_main(args)
@@ -281,7 +292,7 @@ def main(argv=None) -> int:
         study = study_from_args(args)
         t0 = time.perf_counter()
         summary = run_study(study, args.out, resume=args.resume, progress=not args.quiet)
-    except ValueError as err:
+    except (ValueError, MissingExtra) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     if not summary:  # a worker process of a multi-process run: process 0 reports

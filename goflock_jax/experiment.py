@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
+import os
 import time
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from tqdm.auto import tqdm
 
 from goflock_jax import metrics, parallel
 from goflock_jax import world as world_lib
+from goflock_jax.checks import check_delta, check_grid
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
 from goflock_jax.types import Params, World
 
@@ -123,21 +126,25 @@ class ScenarioSource:
         return world, f"{study.scenario}:{s}"
 
 
-def check_grid(cfg: Config, world: World, name: str) -> None:
-    need = world_lib.grid_shape_for_bounds(np.asarray(world.bounds), cfg.grid_cell)
-    if any(n > g for n, g in zip(need, cfg.grid_shape, strict=True)):
-        raise ValueError(
-            f"Config.grid_shape = {cfg.grid_shape} at grid_cell = {cfg.grid_cell} m does not "
-            f"cover world {name} (needs at least {need}); raise grid_shape or grid_cell"
-        )
+def undefined_metrics(world: World) -> set[str]:
+    """Metrics a world cannot have: min_interagent with one drone, min_obstacle without
+    obstacles (written as empty cells, summarised as n/a; never a placeholder number)."""
+    out = set()
+    if np.shape(world.starts)[0] < 2:
+        out.add("min_interagent")
+    if not any(np.any(np.asarray(m)) for m in (world.box_mask, world.cyl_mask, world.ell_mask)):
+        out.add("min_obstacle")
+    return out
 
 
-def _row(cfg: Config, run: int, name: str, m: dict) -> dict:
+def _row(cfg: Config, run: int, name: str, m: dict, undefined=frozenset()) -> dict:
     row = {"controller": cfg.controller, "run": run, "world": name,
            "collision_response": cfg.collision_response}  # fmt: skip
     for key in RUN_FIELDS[4:]:
         value = m[key]
         row[key] = bool(value) if value.dtype == bool else float(value)
+    for key in undefined:
+        row[key] = ""
     return row
 
 
@@ -154,7 +161,8 @@ def read_runs(path: Path) -> dict[str, np.ndarray]:
     for name in RUN_FIELDS[4:]:
         text = cols[name]
         is_flag = len(text) and text[0] in ("True", "False")
-        cols[name] = text == "True" if is_flag else text.astype(np.float64)
+        # an empty cell: a metric the run cannot have (undefined_metrics)
+        cols[name] = text == "True" if is_flag else np.where(text == "", "nan", text).astype(float)
     cols["run"] = cols["run"].astype(np.int64)
     return cols
 
@@ -178,6 +186,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     """
     validate_params(study.params)
     validate_config(study.cfg)
+    check_delta(study.params, study.cfg)
     for c in study.controllers:
         validate_config(dataclasses.replace(study.cfg, controller=c))
     if study.runs < 1 or study.chunk < 1:
@@ -191,7 +200,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     process, n_processes = jax.process_index(), jax.process_count()
     out = Path(out_dir)
     mine = part_dir(out, process, n_processes)
-    mine.mkdir(parents=True, exist_ok=True)
+    check_writable(mine)
     runs_csv, study_json = mine / "runs.csv", out / "study.json"
     description = study.describe()
     if resume and study_json.exists():
@@ -203,11 +212,11 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     elif runs_csv.exists() and not resume:
         runs_csv.unlink()
     if process == 0:
-        study_json.write_text(json.dumps(description, indent=2) + "\n")
+        _write_atomic(study_json, json.dumps(description, indent=2) + "\n")
+    if resume:
+        repair_runs(runs_csv)
     existing = read_runs(runs_csv) if resume else {}
     done = set(zip(existing.get("controller", []), existing.get("run", []), strict=True))
-    if resume and existing:  # rewrite without a possibly torn last line
-        _write_csv(runs_csv, existing)
     figure_runs = _load_figure_runs(mine) if resume else {}
     my_runs = [r for r in range(source.n_total) if r % n_processes == process]
 
@@ -227,12 +236,12 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
                 t0 = time.perf_counter()
                 new_rows, trajs = _run_chunk(study, cfg, source, ids, n_devices)
                 timing.setdefault(controller, []).append(time.perf_counter() - t0)
-                writer.writerows(new_rows)
-                f.flush()
                 for run, traj in trajs.items():
                     figure_runs[(controller, run)] = traj
-                if trajs:
+                if trajs:  # before the rows: a run in runs.csv has its figure data saved
                     _save_figure_runs(mine, figure_runs)
+                writer.writerows(new_rows)
+                f.flush()
                 bar.update(len(ids))
     bar.close()
     if n_processes > 1:
@@ -249,22 +258,57 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
             for c, t in timing.items()
         }
         summary["devices"] = n_devices
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` and write a probe file in it, or raise a ValueError naming it (before
+    any flight)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--out {folder}: cannot write there ({err.strerror or err})") from None
+
+
+def repair_runs(path: Path) -> None:
+    """Cut a last line that was not completely written (the process was killed mid-write):
+    every complete row ends in a newline. A header cut short leaves an empty file."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        _write_atomic(path, data[: data.rfind(b"\n") + 1])
+    header = path.read_text().split("\n", 1)[0].strip()
+    if header and header.split(",") != RUN_FIELDS:
+        raise ValueError(f"--resume: {path} has the header {header!r}, not {RUN_FIELDS}")
+
+
+def _write_atomic(path: Path, data: str | bytes) -> None:
+    """Write a file whole or not at all (a temporary file renamed over it)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
 
 
 def _write_csv(path: Path, cols: dict) -> None:
     n = len(cols.get("run", []))
-    with path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(RUN_FIELDS)
-        for i in range(n):
-            writer.writerow([_csv_text(cols[k][i]) for k in RUN_FIELDS])
+    buf = io.StringIO(newline="")
+    writer = csv.writer(buf)
+    writer.writerow(RUN_FIELDS)
+    for i in range(n):
+        writer.writerow([_csv_text(cols[k][i]) for k in RUN_FIELDS])
+    _write_atomic(path, buf.getvalue())
 
 
 def _csv_text(value) -> str:
     if isinstance(value, bool | np.bool_):
         return str(bool(value))
+    if isinstance(value, float | np.floating) and np.isnan(value):
+        return ""  # an undefined metric, as first written
     if isinstance(value, float | np.floating):
         return repr(float(value))
     return str(value)
@@ -296,7 +340,8 @@ def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, ids: list[int]
     m["planner_converged"] = np.asarray(traj.planner_converged)
     rows, trajs = [], {}
     for i, (run, name) in enumerate(zip(ids, names, strict=True)):
-        rows.append(_row(cfg, run, name, {k: v[i] for k, v in m.items()}))
+        values = {k: v[i] for k, v in m.items()}
+        rows.append(_row(cfg, run, name, values, undefined_metrics(worlds[i])))
         if run < FIGURE_RUNS:  # only these trajectories leave the device
             trajs[run] = {
                 "pos": np.asarray(traj.pos[i]), "vel": np.asarray(traj.vel[i]),
@@ -312,8 +357,10 @@ def _save_figure_runs(out: Path, figure_runs: dict) -> None:
         for k in ("pos", "vel", "active"):
             arrays[f"{tag}|{k}"] = t[k]
         worlds[tag] = t["world"]
-    np.savez_compressed(out / "figure_runs.npz", **arrays)
-    (out / "figure_worlds.json").write_text(json.dumps(worlds))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _write_atomic(out / "figure_runs.npz", buf.getvalue())  # first: every listed run is in it
+    _write_atomic(out / "figure_worlds.json", json.dumps(worlds))
 
 
 def _load_figure_runs(out: Path) -> dict:
@@ -336,7 +383,7 @@ def write_outputs(study: Study, out: Path, cols: dict, figure_runs: dict) -> dic
     for controller in study.controllers:
         mask = cols["controller"] == controller if cols else np.zeros(0, bool)
         summary[controller] = metrics.summarise(_select(cols, mask) if cols else {})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if figure_runs:
         from goflock_jax import plots
 
