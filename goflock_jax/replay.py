@@ -1,0 +1,367 @@
+"""Replay: fly one run of a finished study again, with every detail, from its study.json.
+
+A study stores no trajectories: run r of a study is fixed by its study.json (Params, Config,
+scenario or world files, seed) and r, since its world is built from SeedSequence([seed, r]) and
+its noise key is fold_in(PRNGKey(seed), r) (see `experiment`). `refly` rebuilds the Study and
+flies the run again with the study's own compiled chunk runner, so its metrics equal the run's
+runs.csv row field for field (tested on the known map and with depth perception).
+
+What the rollout does not record (each drone's w1..w4, planned path, velocity command, depth
+image and voxel map) comes from `detail`: a replay-only loop that runs sim's own perception
+period (``sim._period``, jitted once) one period at a time and, next to it, the same perception
+update, path descent and APF calls on the same inputs, keeping what the period uses internally.
+Its positions equal the flight's bit for bit (checked on every replay, tested).
+
+The views are `goflock_jax.video` (MP4/GIF) and `goflock_jax.rerun_log` (a Rerun recording);
+their libraries come with the ``[viz]`` extra (`require_viz`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from goflock_jax import apf, experiment, grid_astar, metrics, parallel, perception, sim
+from goflock_jax import world as world_lib
+from goflock_jax.params import Config, make_params, validate_config, validate_params
+from goflock_jax.raycast_depth import Camera
+from goflock_jax.types import World
+
+VIZ_EXTRA = "pip install 'goflock_jax[viz]'"
+VIZ_MODULES = {"video": ("imageio", "imageio_ffmpeg"), "rerun": ("rerun",)}
+
+
+def require_viz(what: str) -> None:
+    """Import the libraries of a view (``"video"`` or ``"rerun"``); a missing one raises an
+    ImportError that names the extra to install."""
+    for module in VIZ_MODULES[what]:
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ImportError(
+                f"the {what} view needs the {module!r} package of the viz extra: {VIZ_EXTRA}"
+            ) from err
+
+
+# ---------------------------------------------------------------------------------------------
+# The study and the flight
+
+
+def config_from_dict(data: dict) -> Config:
+    """The Config that ``dataclasses.asdict`` wrote into study.json (lists back to tuples)."""
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ValueError(f"study.json config: unknown field(s) {sorted(unknown)}")
+    values = {}
+    for name, value in data.items():
+        default = fields[name].default
+        if isinstance(default, Camera):
+            value = Camera(**value)
+        elif isinstance(default, tuple):
+            value = tuple(value)
+        values[name] = value
+    return validate_config(Config(**values))
+
+
+def load_study(folder: str | Path) -> experiment.Study:
+    """The Study described by folder/study.json. World files are found as written, else next
+    to study.json."""
+    folder = Path(folder)
+    path = folder / "study.json"
+    if not path.exists():
+        raise ValueError(f"{folder}: no study.json (is it the --out folder of a goflock run?)")
+    data = json.loads(path.read_text())
+    files = []
+    for f in data["world_files"]:
+        candidates = [Path(f), folder / Path(f).name]
+        found = next((c for c in candidates if c.exists()), None)
+        if found is None:
+            raise ValueError(f"{path}: world file {f} not found (nor next to study.json)")
+        files.append(str(found))
+    return experiment.Study(
+        params=validate_params(make_params(**data["params"])),
+        cfg=config_from_dict(data["config"]),
+        controllers=tuple(data["controllers"]),
+        scenario=data["scenario"],
+        world_files=tuple(files),
+        n_agents=data["n_agents"],
+        runs=data["runs"],
+        seed=data["seed"],
+    )
+
+
+@dataclasses.dataclass
+class Flight:
+    """One run flown again. Arrays cover the ticks the episode ran (T = row["duration"] / dt).
+
+    pos, vel  f32[T,M,3]  state after each tick (m, m/s)
+    w1        f32[T,M,3]  each drone's target waypoint during the tick
+    row       the run's metrics, the fields of its runs.csv row (experiment.RUN_FIELDS)
+    """
+
+    study: experiment.Study
+    controller: str
+    run: int
+    world: World
+    world_name: str
+    key: jax.Array
+    pos: np.ndarray
+    vel: np.ndarray
+    w1: np.ndarray
+    row: dict
+
+    @property
+    def cfg(self) -> Config:
+        return dataclasses.replace(self.study.cfg, controller=self.controller)
+
+    @property
+    def world_dict(self) -> dict:
+        return world_lib.world_to_dict(self.world)
+
+    @property
+    def title(self) -> str:
+        return f"{self.controller} · {self.world_name} · run {self.run}"
+
+
+def check_run(study: experiment.Study, controller: str, run: int) -> None:
+    """ValueError unless ``controller`` is one of the study's and ``run`` one of its runs."""
+    if controller not in study.controllers:
+        raise ValueError(f"--controller {controller!r}; the study ran {list(study.controllers)}")
+    n_total = experiment.ScenarioSource(study).n_total
+    if not (isinstance(run, int) and 0 <= run < n_total):
+        raise ValueError(f"--run {run} must be an integer in [0, {n_total - 1}]")
+
+
+def fly(
+    study: experiment.Study, controller: str, runs, chunk: int | None = None, n_devices: int = 1
+) -> list[Flight]:
+    """Fly ``runs`` of ``controller`` again, ``chunk`` scenarios per compiled call over
+    ``n_devices`` local devices (with the study's chunk and devices, `goflock run` reuses the
+    study's compiled function). Returns one Flight per run."""
+    runs = [int(r) for r in runs]
+    for r in runs:
+        check_run(study, controller, r)
+    cfg = dataclasses.replace(study.cfg, controller=controller)
+    source = experiment.ScenarioSource(study)
+    chunk = chunk or len(runs)
+    size = parallel.padded_chunk(chunk, n_devices)
+    runner = parallel.chunk_runner(cfg, n_devices)
+    base = jax.random.PRNGKey(study.seed)
+    flights = []
+    for start in range(0, len(runs), chunk):
+        ids = runs[start : start + chunk]
+        worlds, names = zip(*(source.world(r) for r in ids), strict=True)
+        for w, name in zip(worlds, names, strict=True):
+            world_lib.validate_world(w)
+            experiment.check_grid(cfg, w, name)
+        padded = list(ids) + [ids[-1]] * (size - len(ids))  # as experiment._run_chunk pads
+        batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(ids)))
+        keys = jnp.stack([jax.random.fold_in(base, r) for r in padded])
+        m, traj = runner(study.params, batch, keys)
+        m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
+        m["planner_converged"] = np.asarray(traj.planner_converged)
+        for i, (run, name) in enumerate(zip(ids, names, strict=True)):
+            row = experiment._row(controller, run, name, {k: v[i] for k, v in m.items()})
+            n = int(round(row["duration"] / cfg.dt))
+            flights.append(
+                Flight(
+                    study=study,
+                    controller=controller,
+                    run=run,
+                    world=worlds[i],
+                    world_name=name,
+                    key=keys[i],
+                    pos=np.asarray(traj.pos[i, :n]),
+                    vel=np.asarray(traj.vel[i, :n]),
+                    w1=np.asarray(traj.w1[i, :n]),
+                    row=row,
+                )  # fmt: skip
+            )
+    return flights
+
+
+def refly(folder: str | Path, run: int, controller: str | None = None) -> Flight:
+    """Run ``run`` of ``controller`` (default: the study's first) of the study in ``folder``."""
+    study = load_study(folder)
+    controller = controller or study.controllers[0]
+    check_run(study, controller, run)
+    return fly(study, controller, [run])[0]
+
+
+def metrics_json(flight: Flight) -> str:
+    """The replayed run's metrics as JSON, the fields of its runs.csv row (an endless
+    time_to_goal is written as Infinity, Python's json reads it back)."""
+    return json.dumps(flight.row, indent=2) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# What the rollout does not record
+
+
+@dataclasses.dataclass
+class Detail:
+    """Per-tick and per-perception-period data of a Flight (T ticks, K periods, M drones).
+
+    pos, vel     f32[T,M,3]    state after each tick, from the replay loop (= Flight.pos)
+    v_cmd        f32[T,M,3]    velocity command of each tick (m/s)
+    period_time  f64[K]        time of each perception update (s)
+    w1..w4       f32[K,M,3]    each drone's Percept waypoints (perception.Percept)
+    goal_visible bool[K,M]
+    path         f32[K,M,S,3]  planned path: the descent down the distance field (world m)
+    camera_pos   f32[K,M,3]    depth perception: camera position (the believed position)
+    camera_rot   f32[K,M,3,3]  camera-to-world rotation (camera x forward, y left, z up)
+    depth        f32[K,M,H,W]  depth image (z-depth, m; +inf invalid)
+    occupied     K lists of M f32[n,3]: centres of the voxel map's occupied cells
+    (the camera fields are None with the known map)
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    v_cmd: np.ndarray
+    period_time: np.ndarray
+    w1: np.ndarray
+    w2: np.ndarray
+    w3: np.ndarray
+    w4: np.ndarray
+    goal_visible: np.ndarray
+    path: np.ndarray
+    camera_pos: np.ndarray | None = None
+    camera_rot: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    occupied: list | None = None
+
+
+def _descent(cfg: Config, dist, origin, p, shape):
+    """The planned path f32[S,3] (world m) of a drone at believed p, as select_w1 walks it."""
+    start = jnp.clip(
+        grid_astar.nearest_cell(grid_astar.world_to_cell(p, origin, cfg.grid_cell)),
+        0, jnp.asarray(shape, jnp.int32) - 1,
+    )  # fmt: skip
+    cells = grid_astar.descend_path(dist, start, cfg.path_steps)
+    return grid_astar.cell_to_world(cells, origin, cfg.grid_cell)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _initial_carry(params, cfg: Config, world: World, key):
+    return sim._initial_carry(params, cfg, world, key)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _detail_period(params, cfg: Config, world: World, key, k, carry):
+    """sim's period k, plus what it used: (new carry, its records, extras)."""
+    new, records = sim._period(params, cfg, world, key, k, carry, may_be_done=False)
+    # The inputs of the period's perception update, derived as sim._period derives them.
+    period_key = jax.random.fold_in(key, k)
+    k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
+    believed = sim._believed(cfg, carry.body.pos, k_pose)
+    rot = getattr(carry.body, "rot", None)
+    pstate, percepts, _ = perception.update_perception(
+        params, cfg, world, carry.perception, believed, carry.body.vel, k_sense, rot
+    )
+    # Each tick's command, from the state before it, as the tick computes it.
+    pos_before = jnp.concatenate([carry.body.pos[None], records.pos[:-1]])
+    vel_before = jnp.concatenate([carry.body.vel[None], records.vel[:-1]])
+
+    def command(t, p, v):
+        k_pos, _ = jax.random.split(jax.random.fold_in(period_key, t))
+        return apf.flock_velocities(
+            params, cfg.controller, cfg.n_neighbours, sim._believed(cfg, p, k_pos), v,
+            percepts, world.goal, cfg=cfg,
+        )  # fmt: skip
+
+    ticks = jnp.arange(cfg.perception_period)
+    v_cmd = jax.vmap(command)(ticks, pos_before, vel_before)
+    extras = {"percept": percepts, "v_cmd": v_cmd}
+    if cfg.perception == "depth":
+        from goflock_jax import depth_perception as dp
+        from goflock_jax import raycast_depth as rd
+
+        m = believed.shape[0]
+        keys = jax.random.split(k_sense, m)  # the keys of the update's images
+
+        def image(i):
+            rotation = rd.yaw_pitch_rotation(pstate.yaw[i]) if rot is None else rot[i]
+            depth = dp.render(
+                cfg, world, believed[i], rotation, believed, jnp.arange(m) != i, keys[i],
+                level=rot is None,
+            )  # fmt: skip
+            return depth, rotation
+
+        extras["depth"], extras["camera_rot"] = jax.lax.map(image, jnp.arange(m))
+        extras["camera_pos"] = believed
+        extras["occupied"] = pstate.log_odds > 0.0
+        extras["origin"] = pstate.origin
+        extras["path"] = jax.lax.map(
+            lambda x: _descent(cfg, x[0], x[1], x[2], cfg.map_shape),
+            (pstate.dist, pstate.origin, believed),
+        )
+    else:
+        extras["path"] = jax.lax.map(
+            lambda p: _descent(cfg, pstate.dist, pstate.origin, p, cfg.grid_shape), believed
+        )
+    return new, records, extras
+
+
+def detail(flight: Flight) -> Detail:
+    """Fly ``flight`` again period by period and keep what the rollout does not record.
+    Raises RuntimeError if the positions differ from the flight's (they must not)."""
+    cfg, study = flight.cfg, flight.study
+    n_ticks = len(flight.pos)
+    period = cfg.perception_period
+    carry = _initial_carry(study.params, cfg, flight.world, flight.key)
+    recs, extras = [], []
+    for k in range(-(-n_ticks // period)):
+        carry, rec, ext = _detail_period(
+            study.params, cfg, flight.world, flight.key, jnp.int32(k), carry
+        )
+        recs.append(jax.device_get(rec))
+        extras.append(jax.device_get(ext))
+
+    def ticks(name):
+        return np.concatenate([getattr(r, name) for r in recs])[:n_ticks]
+
+    def periods(get):
+        return np.stack([get(e) for e in extras])
+
+    pos = ticks("pos")
+    if not np.array_equal(pos, flight.pos):
+        worst = float(np.max(np.abs(pos - flight.pos)))
+        raise RuntimeError(f"replay loop left the flight's path (by up to {worst:.3g} m)")
+    out = Detail(
+        pos=pos,
+        vel=ticks("vel"),
+        v_cmd=np.concatenate([e["v_cmd"] for e in extras])[:n_ticks],
+        period_time=np.arange(len(extras)) * period * cfg.dt,
+        w1=periods(lambda e: e["percept"].w1),
+        w2=periods(lambda e: e["percept"].w2),
+        w3=periods(lambda e: e["percept"].w3),
+        w4=periods(lambda e: e["percept"].w4),
+        goal_visible=periods(lambda e: e["percept"].goal_visible),
+        path=periods(lambda e: e["path"]),
+    )
+    if cfg.perception == "depth":
+        out.camera_pos = periods(lambda e: e["camera_pos"])
+        out.camera_rot = periods(lambda e: e["camera_rot"])
+        out.depth = periods(lambda e: e["depth"])
+        cell = cfg.grid_cell
+        out.occupied = [
+            [e["origin"][i] + (np.argwhere(occ) + 0.5) * cell for i, occ in enumerate(cells)]
+            for e, cells in ((e, e["occupied"]) for e in extras)
+        ]
+    return out
+
+
+def time_series(flight: Flight) -> dict[str, np.ndarray]:
+    """D(t), CS(t) (NaN where undefined) at the end of each tick: t (s), D (m), CS."""
+    d = np.asarray(metrics.dispersion(flight.pos))
+    cs, ok = (np.asarray(a) for a in metrics.cosine_similarity(flight.vel))
+    t = (np.arange(len(flight.pos)) + 1) * flight.cfg.dt
+    return {"t": t, "D": d, "CS": np.where(ok, cs, np.nan)}
