@@ -353,8 +353,8 @@ def detail(flight: Flight) -> Detail:
         out.depth = periods(lambda e: e["depth"])
         cell = cfg.grid_cell
         out.occupied = [
-            [e["origin"][i] + (np.argwhere(occ) + 0.5) * cell for i, occ in enumerate(cells)]
-            for e, cells in ((e, e["occupied"]) for e in extras)
+            [o + (np.argwhere(occ) + 0.5) * cell for o, occ in zip(*cells, strict=True)]
+            for cells in ((e["origin"], e["occupied"]) for e in extras)
         ]
     return out
 
@@ -365,3 +365,15 @@ def time_series(flight: Flight) -> dict[str, np.ndarray]:
     cs, ok = (np.asarray(a) for a in metrics.cosine_similarity(flight.vel))
     t = (np.arange(len(flight.pos)) + 1) * flight.cfg.dt
     return {"t": t, "D": d, "CS": np.where(ok, cs, np.nan)}
+
+
+def write_video(flight: Flight, path: str | Path, fps: float = 15.0) -> int:
+    """The flight's video (goflock_jax.video) at ``path`` (.mp4/.gif); returns its frames."""
+    from goflock_jax import video
+
+    video.check_fps(fps)
+    require_viz("video")
+    frames = video.frames(
+        flight.world_dict, flight.pos, flight.vel, flight.w1, flight.cfg.dt, fps, flight.title
+    )
+    return video.write(path, frames, fps)
