@@ -1,5 +1,6 @@
-"""Command line: ``goflock run`` (a Monte-Carlo study, a thin layer over `experiment`) and
-``goflock tune`` (gain tuning, a thin layer over `tune`)."""
+"""Command line: ``goflock run`` (a Monte-Carlo study, a thin layer over `experiment`),
+``goflock tune`` (gain tuning, a thin layer over `tune`) and ``goflock replay`` (one run of a
+study flown again as a video, a Rerun recording or its metrics, a thin layer over `replay`)."""
 
 from __future__ import annotations
 
@@ -98,9 +99,68 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     run.add_argument("--resume", action="store_true", help="continue an interrupted study")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--video",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write the videos of the first K runs of each controller (viz extra)",
+    )
     add_parallel_options(run)
     _add_tune_parser(sub)
+    _add_replay_parser(sub)
     return parser
+
+
+def _add_replay_parser(sub) -> None:
+    r = sub.add_parser("replay", help="fly one run of a study again: video, Rerun, metrics")
+    r.add_argument("dir", metavar="DIR", help="the study folder (goflock run --out)")
+    r.add_argument("--run", type=int, required=True, metavar="R", help="run index (runs.csv)")
+    r.add_argument("--controller", default=None, help="default: the study's first")
+    r.add_argument("--video", metavar="FILE.mp4|.gif", help="top and side view")
+    r.add_argument("--fps", type=float, default=15.0, help="video frames per simulated second")
+    r.add_argument("--rerun", metavar="FILE.rrd", help="Rerun recording")
+    r.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer")
+    r.add_argument("--metrics", metavar="FILE.json", help="the run's metrics (runs.csv fields)")
+
+
+def replay_main(args) -> int:
+    import subprocess
+    import tempfile
+
+    from goflock_jax import replay, video
+
+    try:
+        if not (args.video or args.rerun or args.spawn or args.metrics):
+            raise ValueError("nothing to write: give --video, --rerun, --spawn or --metrics")
+        if args.video:
+            video.check_fps(args.fps)
+            if Path(args.video).suffix.lower() not in video.FORMATS:
+                raise ValueError(f"--video {args.video}: must end in one of {list(video.FORMATS)}")
+            replay.require_viz("video")
+        if args.rerun and Path(args.rerun).suffix != ".rrd":
+            raise ValueError(f"--rerun {args.rerun}: the recording must end in .rrd")
+        if args.rerun or args.spawn:
+            replay.require_viz("rerun")
+        flight = replay.refly(args.dir, args.run, args.controller)
+    except (ValueError, ImportError) as err:
+        print(f"goflock: error: {err}", file=sys.stderr)
+        return 2
+    print(f"replayed {flight.title}: " + ", ".join(
+        f"{k} {flight.row[k]:.3g}" for k in ("D", "CS", "AV", "duration")))  # fmt: skip
+    if args.metrics:
+        Path(args.metrics).write_text(replay.metrics_json(flight))
+        print(f"wrote {args.metrics}")
+    if args.video:
+        n = replay.write_video(flight, args.video, args.fps)
+        print(f"wrote {args.video} ({n} frames at {args.fps:g} fps)")
+    if args.rerun or args.spawn:
+        path = args.rerun or str(Path(tempfile.mkdtemp()) / "replay.rrd")
+        replay.write_recording(flight, path)
+        print(f"wrote {path}")
+        if args.spawn:
+            subprocess.Popen([sys.executable, "-m", "rerun", path])
+    return 0
 
 
 def study_from_args(args):
@@ -267,6 +327,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "tune":
         return tune_main(args)
+    if args.command == "replay":
+        return replay_main(args)
     from goflock_jax.experiment import format_table, run_study
 
     try:
@@ -276,13 +338,22 @@ def main(argv=None) -> int:
             args.coordinator, args.num_processes, args.process_id, args.distributed
         )
         study = study_from_args(args)
+        if args.video:
+            from goflock_jax import replay
+
+            if args.video < 0:
+                raise ValueError(f"--video {args.video} must be an integer in [0, inf)")
+            replay.require_viz("video")
         t0 = time.perf_counter()
         summary = run_study(study, args.out, resume=args.resume, progress=not args.quiet)
-    except ValueError as err:
+    except (ValueError, ImportError) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     if not summary:  # a worker process of a multi-process run: process 0 reports
         return 0
+    if args.video:
+        for path in replay.write_study_videos(study, args.out, args.video):
+            print(f"wrote {path}")
     print(format_table(summary))
     print(
         f"\n{time.perf_counter() - t0:.1f} s; wrote {args.out}/summary.json, runs.csv, figure.png"

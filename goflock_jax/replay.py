@@ -377,3 +377,32 @@ def write_video(flight: Flight, path: str | Path, fps: float = 15.0) -> int:
         flight.world_dict, flight.pos, flight.vel, flight.w1, flight.cfg.dt, fps, flight.title
     )
     return video.write(path, frames, fps)
+
+
+def write_recording(flight: Flight, path: str | Path) -> Detail:
+    """The flight's Rerun recording (goflock_jax.rerun_log) at ``path`` (.rrd); returns the
+    Detail it was made from."""
+    from goflock_jax import rerun_log
+
+    if Path(path).suffix != ".rrd":
+        raise ValueError(f"--rerun {path}: the recording must end in .rrd")
+    require_viz("rerun")
+    det = detail(flight)
+    rerun_log.record(flight, det, path)
+    return det
+
+
+def write_study_videos(
+    study: experiment.Study, folder: str | Path, k: int, fps: float = 15.0
+) -> list[Path]:
+    """Videos of the first ``k`` runs of each controller, as ``folder``/video-NAME-run-R.mp4;
+    flown with the study's chunk and devices, so its compiled chunk runner is reused."""
+    n_devices = len(parallel.local_devices(study.devices))
+    n = min(k, experiment.ScenarioSource(study).n_total)
+    paths = []
+    for controller in study.controllers:
+        for f in fly(study, controller, range(n), study.chunk, n_devices):
+            path = Path(folder) / f"video-{controller}-run-{f.run}.mp4"
+            write_video(f, path, fps)
+            paths.append(path)
+    return paths
