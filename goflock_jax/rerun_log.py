@@ -118,7 +118,13 @@ def record(flight, detail, path: str | Path) -> None:
     colours = _colours(m)
     labels = [f"drone {i}" for i in range(m)]
     depth = detail.depth is not None
-    views = [rrb.Spatial3DView(origin="world", name="world")]
+    (x0, y0, z0), (x1, y1, z1) = world["bounds"]
+    centre, size = np.array([x0 + x1, y0 + y1, z0 + z1]) / 2, np.array([x1 - x0, y1 - y0, z1 - z0])
+    eye = rrb.EyeControls3D(  # from behind the start, above: the flock flies away from it
+        position=centre + np.array([-0.5, -0.45, 0.35]) * size.max(), look_target=centre,
+        eye_up=[0, 0, 1],
+    )  # fmt: skip
+    views = [rrb.Spatial3DView(origin="world", name="world", eye_controls=eye)]
     if depth:
         views.append(
             rrb.Vertical(
@@ -131,7 +137,11 @@ def record(flight, detail, path: str | Path) -> None:
         )
     else:
         views.append(rrb.TimeSeriesView(origin="metrics", name="D(t), CS(t)"))
-    blueprint = rrb.Blueprint(rrb.Horizontal(*views, column_shares=[3, 1]))
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(*views, column_shares=[3, 1]),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE),
+    )
 
     rec = rr.RecordingStream("goflock_replay")
     rec.set_log_time_enabled(False)
@@ -174,7 +184,7 @@ def record(flight, detail, path: str | Path) -> None:
     for k, t in enumerate(detail.period_time):
         rec.set_time(TIMELINE, duration=float(t))
         for j, w in enumerate((detail.w1, detail.w2, detail.w3, detail.w4), start=1):
-            rec.log(f"world/w{j}", rr.Points3D(w[k], colors=colours, radii=0.1, labels=labels))
+            rec.log(f"world/w{j}", rr.Points3D(w[k], colors=colours, radii=0.1))
         rec.log("world/path", rr.LineStrips3D(detail.path[k], colors=colours))
         if not depth:
             continue
