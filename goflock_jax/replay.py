@@ -100,7 +100,7 @@ def load_study(folder: str | Path) -> experiment.Study:
 
 @dataclasses.dataclass
 class Flight:
-    """One run flown again. Arrays cover the ticks the episode ran (T = row["duration"] / dt).
+    """One run flown again. Arrays cover the T ticks the episode ran (T dt = row["duration"]).
 
     pos, vel  f32[T,M,3]  state after each tick (m, m/s)
     w1        f32[T,M,3]  each drone's target waypoint during the tick
@@ -170,7 +170,7 @@ def fly(
         m["planner_converged"] = np.asarray(traj.planner_converged)
         for i, (run, name) in enumerate(zip(ids, names, strict=True)):
             row = experiment._row(controller, run, name, {k: v[i] for k, v in m.items()})
-            n = int(round(row["duration"] / cfg.dt))
+            n = int(np.sum(np.asarray(traj.active[i])))  # the ticks the episode ran
             flights.append(
                 Flight(
                     study=study,
@@ -183,7 +183,7 @@ def fly(
                     vel=np.asarray(traj.vel[i, :n]),
                     w1=np.asarray(traj.w1[i, :n]),
                     row=row,
-                )  # fmt: skip
+                )
             )
     return flights
 

@@ -251,3 +251,28 @@ def test_replay_errors(known_study, capsys, extra, message):
 def test_replay_needs_a_study_folder(tmp_path, capsys):
     assert cli.main(["replay", str(tmp_path), "--run", "0", "--metrics", "m.json"]) == 2
     assert "no study.json" in capsys.readouterr().err
+
+
+def test_study_figure_side_view(known_study, monkeypatch, tmp_path):
+    """The figure's second row: each drone's altitude (its z) over the distance it has
+    travelled, which is at least the straight distance from its start."""
+    from goflock_jax import plots
+
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)
+    flight = replay.refly(known_study, 0)
+    active = np.ones(len(flight.pos), bool)
+    runs = {("goflock", 0): {"pos": flight.pos, "vel": flight.vel, "active": active,
+                             "world": flight.world_dict}}  # fmt: skip
+    plots.study_figure(flight.study, runs, tmp_path / "f.png")
+    side = figures[0].axes[1]
+    assert side.get_ylabel() == "altitude z (m)"
+    starts = np.asarray(flight.world_dict["starts"])
+    lines = side.get_lines()
+    assert len(lines) == flight.pos.shape[1]
+    for i, line in enumerate(lines):
+        x, z = line.get_xdata(), line.get_ydata()
+        np.testing.assert_array_equal(z[1:], flight.pos[:, i, 2])
+        assert x[0] == 0 and np.all(np.diff(x) >= 0)
+        straight = np.linalg.norm(flight.pos[-1, i] - starts[i])
+        assert x[-1] >= straight - 1e-6 and x[-1] > 1.0
