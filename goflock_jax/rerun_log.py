@@ -100,24 +100,11 @@ def _trails(states: np.ndarray, n: int) -> list[np.ndarray]:
     return strips
 
 
-def record(flight, detail, path: str | Path) -> None:
-    """Write the Rerun recording of ``flight`` (replay.Flight) with its ``detail``
-    (replay.Detail) to ``path`` (.rrd)."""
-    import rerun as rr
+def _blueprint(world: dict, m: int, depth: bool):
+    """The default layout: the 3D world from behind the start, D(t)/CS(t), and with depth
+    perception the first two drones' depth images."""
     import rerun.blueprint as rrb
 
-    from goflock_jax import replay
-
-    path = Path(path)
-    if path.suffix != ".rrd":
-        raise ValueError(f"--rerun {path}: the recording must end in .rrd")
-    cfg = flight.cfg
-    dt = cfg.dt
-    world = flight.world_dict
-    m = flight.pos.shape[1]
-    colours = _colours(m)
-    labels = [f"drone {i}" for i in range(m)]
-    depth = detail.depth is not None
     (x0, y0, z0), (x1, y1, z1) = world["bounds"]
     centre, size = np.array([x0 + x1, y0 + y1, z0 + z1]) / 2, np.array([x1 - x0, y1 - y0, z1 - z0])
     eye = rrb.EyeControls3D(  # from behind the start, above: the flock flies away from it
@@ -142,6 +129,27 @@ def record(flight, detail, path: str | Path) -> None:
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=TIMELINE),
     )
+    return blueprint
+
+
+def record(flight, detail, path: str | Path) -> None:
+    """Write the Rerun recording of ``flight`` (replay.Flight) with its ``detail``
+    (replay.Detail) to ``path`` (.rrd)."""
+    import rerun as rr
+
+    from goflock_jax import replay
+
+    path = Path(path)
+    if path.suffix != ".rrd":
+        raise ValueError(f"--rerun {path}: the recording must end in .rrd")
+    cfg = flight.cfg
+    dt = cfg.dt
+    world = flight.world_dict
+    m = flight.pos.shape[1]
+    colours = _colours(m)
+    labels = [f"drone {i}" for i in range(m)]
+    depth = detail.depth is not None
+    blueprint = _blueprint(world, m, depth)
 
     rec = rr.RecordingStream("goflock_replay")
     rec.set_log_time_enabled(False)
