@@ -6,7 +6,7 @@ Serves FILE.rrd over HTTP (port 8000), starts Rerun's own web viewer (`rerun --w
 port 9090, WebGL), opens it on the file in headless Chromium (WebGL on the CPU through
 SwiftShader) and, WAIT_S seconds later, saves a screenshot through the DevTools protocol. The
 viewer plays the recording from the start, slowly on a software renderer (on this project's
-loaded 2-core machine 6 simulated seconds in 420 s), so WAIT_S picks the moment shown. Needs
+loaded 2-core machine 10 simulated seconds in 300 s), so WAIT_S picks the moment shown. Needs
 `chromium` (Debian: apt-get install chromium), the viz extra and `websockets`.
 """
 
