@@ -15,6 +15,8 @@ import base64
 import functools
 import http.server
 import json
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -73,6 +75,7 @@ def main(rrd: str, out: str, wait_s: float = 60.0) -> None:
         ["rerun", "--web-viewer", "--web-viewer-port", "9090", "--port", "9876",
          "--renderer", "webgl"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # `rerun` is a launcher: its viewer is a child process
     )  # fmt: skip
     time.sleep(5)
     file_url = urllib.parse.quote(f"http://127.0.0.1:8000/{rrd.name}", safe="")
@@ -87,7 +90,7 @@ def main(rrd: str, out: str, wait_s: float = 60.0) -> None:
         Path(out).write_bytes(asyncio.run(_capture(page["webSocketDebuggerUrl"])))
     finally:
         browser.terminate()
-        viewer.terminate()
+        os.killpg(viewer.pid, signal.SIGTERM)
         browser.wait(timeout=30)
         viewer.wait(timeout=30)
         server.shutdown()
