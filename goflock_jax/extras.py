@@ -8,6 +8,7 @@ import importlib
 EXTRAS = {
     "mjx": "the rigid-body drones (Config.dynamics = 'quadrotor' or 'mjx'; MuJoCo and MJX)",
     "tune": "the evolution strategies of goflock tune (--method cmaes/snes/openes; evosax)",
+    "viz": "the replay views (videos: imageio, imageio-ffmpeg; recordings: rerun-sdk)",
 }
 
 
