@@ -117,6 +117,13 @@ def _constant(*xs):
     return tuple(jax.lax.stop_gradient(jnp.asarray(x, jnp.float32)) for x in xs)
 
 
+# vmap of the path descent and line of sight: an input that the vmap does not batch (the
+# known map, shared by every drone of a scenario) gets a size-1 axis that the kernel
+# broadcasts, instead of one copy per drone ("broadcast_all" copied 9 x the distance field
+# per perception update of a 9-drone flock).
+_SHARED = "expand_dims"
+
+
 def _require():
     if not _load():
         raise RuntimeError("goflock_jax.native: the kernels are unavailable (see the warning)")
@@ -173,7 +180,7 @@ def descend_path(dist, start, n_steps: int):
     call = jax.ffi.ffi_call(
         "goflock_descend_path",
         jax.ShapeDtypeStruct((*dist.shape[:-3], n_steps + 1, 3), jnp.int32),
-        vmap_method="broadcast_all",
+        vmap_method=_SHARED,
     )
     return call(dist, start)
 
@@ -208,7 +215,7 @@ def first_hidden(free, agent, targets, skip, t, n_test):
         raise ValueError(f"first_hidden: skip [n] and t [S], got {skip.shape}, {t.shape}")
     _require()
     call = jax.ffi.ffi_call(
-        "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method="broadcast_all"
+        "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method=_SHARED
     )
     return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32))
 

@@ -7,7 +7,8 @@
 //   GoflockDilateCube3        depth_perception._dilate_cube3
 //   GoflockNearestVoxels      occupancy._nearest_voxels
 //
-// Leading dims of every input are a batch (vmap), each element handled on its own. XLA's CPU
+// Leading dims of every input are a batch (vmap), each element handled on its own (the path
+// descent and line of sight broadcast inputs that the vmap does not batch: see Broadcast). XLA's CPU
 // code runs these sequential loops as scalar code (~2.3 ns per cell and sweep step); here only
 // the loops are compiled ahead, the arithmetic is the JAX code's.
 //
@@ -57,6 +58,38 @@ bool batched_grid(const Buf& buf, Batched* out) {
   out->batch = out->n > 0 ? static_cast<int64_t>(buf.element_count()) / out->n : 0;
   return true;
 }
+
+// The leading (batch) dims of a buffer, without its `trailing` per-element dims. Under
+// vmap_method="expand_dims" an input that a vmap does not batch gets a leading dim of size 1
+// instead of a copy per batch element: such dims broadcast (NumPy rules, equal ranks), so a
+// grid shared by all the drones of a scenario is read in place.
+struct Broadcast {
+  std::vector<int64_t> dims;
+  int64_t count = 1;
+  template <typename Dims>
+  Broadcast(const Dims& all, size_t trailing) {
+    const size_t nd = all.size() >= trailing ? all.size() - trailing : 0;
+    for (size_t d = 0; d < nd; ++d) dims.push_back(all[d]), count *= all[d];
+  }
+  // Same rank as `out`, each dim equal to out's or 1.
+  bool fits(const Broadcast& out) const {
+    if (dims.size() != out.dims.size()) return false;
+    for (size_t d = 0; d < dims.size(); ++d)
+      if (dims[d] != 1 && dims[d] != out.dims[d]) return false;
+    return true;
+  }
+  // Flat batch index in this buffer of the element read by output batch element `b`.
+  int64_t index(int64_t b, const Broadcast& out) const {
+    int64_t idx = 0, stride = 1;
+    for (size_t d = dims.size(); d-- > 0;) {
+      const int64_t o = b % out.dims[d];
+      b /= out.dims[d];
+      if (dims[d] != 1) idx += o * stride;
+      stride *= dims[d];
+    }
+    return idx;
+  }
+};
 
 #define GF_INLINE inline __attribute__((always_inline))
 
@@ -362,13 +395,15 @@ ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
   if (!batched_grid(dist, &shape))
     return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
   const Grid& g = shape.g;
-  const int64_t n = shape.n, batch = shape.batch;
   const auto pdims = path->dimensions();
-  if (static_cast<int64_t>(start.element_count()) != 3 * batch || pdims.size() < 2)
-    return ffi::Error::InvalidArgument("start must be [..., 3] with dist's batch shape");
+  const Broadcast out(pdims, 2);
+  const Broadcast d_in(dist.dimensions(), 3), s_in(start.dimensions(), 1);
+  if (pdims.size() < 2 || !d_in.fits(out) || !s_in.fits(out))
+    return ffi::Error::InvalidArgument("dist [..., X, Y, Z], start [..., 3]: leading dims differ");
   const int64_t n_steps = pdims[pdims.size() - 2] - 1;
-  for (int64_t b = 0; b < batch; ++b)
-    descend(dist.typed_data() + b * n, g, start.typed_data() + 3 * b, n_steps,
+  for (int64_t b = 0; b < out.count; ++b)
+    descend(dist.typed_data() + d_in.index(b, out) * shape.n, g,
+            start.typed_data() + 3 * s_in.index(b, out), n_steps,
             path->typed_data() + b * 3 * (n_steps + 1));
   return ffi::Error::Success();
 }
@@ -454,17 +489,22 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
   if (!batched_grid(free, &shape))
     return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
   const Grid& g = shape.g;
-  const int64_t n = shape.n, batch = shape.batch;
+  const Broadcast out(first->dimensions(), 0);
+  const Broadcast f_in(free.dimensions(), 3), a_in(agent.dimensions(), 1);
+  const Broadcast tg_in(targets.dimensions(), 2), sk_in(skip.dimensions(), 1);
+  const Broadcast t_in(t.dimensions(), 1), n_in(n_test.dimensions(), 0);
+  for (const Broadcast* in : {&f_in, &a_in, &tg_in, &sk_in, &t_in, &n_in})
+    if (!in->fits(out)) return ffi::Error::InvalidArgument("first_hidden: leading dims differ");
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
-  for (int64_t b = 0; b < batch; ++b) {
-    const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + b * n;
-    const float* ag = agent.typed_data() + 3 * b;
-    const float* tg = targets.typed_data() + 3 * n_targets * b;
-    const float* sk = skip.typed_data() + n_targets * b;
-    const float* ts = t.typed_data() + n_samples * b;
-    const int64_t m = std::min<int64_t>(n_test.typed_data()[b], n_targets);
+  for (int64_t b = 0; b < out.count; ++b) {
+    const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + f_in.index(b, out) * shape.n;
+    const float* ag = agent.typed_data() + 3 * a_in.index(b, out);
+    const float* tg = targets.typed_data() + 3 * n_targets * tg_in.index(b, out);
+    const float* sk = skip.typed_data() + n_targets * sk_in.index(b, out);
+    const float* ts = t.typed_data() + n_samples * t_in.index(b, out);
+    const int64_t m = std::min<int64_t>(n_test.typed_data()[n_in.index(b, out)], n_targets);
     int32_t hidden = static_cast<int32_t>(n_targets);
     for (int64_t i = 0; i < m; ++i)
       if (!line_of_sight(fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
