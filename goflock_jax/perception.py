@@ -30,12 +30,21 @@ class KnownMap:
     origin     f32[3]       world position of the grid's corner (cell (0,0,0) spans
                             [origin, origin + cell))
     converged  bool[]       the wavefront reached its fixed point within Config.wavefront_rounds
+    index      world.GeometryIndex  candidate primitives per 1 m cell (None when
+                            INDEXED_GEOMETRY is off): the rasterisation evaluates a few
+                            primitives per cell instead of all, with the same occupancy
     """
 
     free: jax.Array
     dist: jax.Array
     origin: jax.Array
     converged: jax.Array
+    index: world_lib.GeometryIndex
+
+
+# Exact geometry queries through a per-cell candidate index (`world.geometry_index`); False
+# runs the exhaustive queries over every padded primitive (the reference the tests compare to).
+INDEXED_GEOMETRY = True
 
 
 def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
@@ -46,12 +55,18 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     # would be after inflation by δ. Every point of a free cell then keeps at least δ clearance.
     half_diagonal = 0.5 * cfg.grid_cell * 3**0.5
     inflate = jax.lax.stop_gradient(params.delta) + half_diagonal
-    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate)
+    index = None
+    if INDEXED_GEOMETRY:
+        shape = world_lib.index_shape(cfg.grid_shape, cfg.grid_cell)
+        index = world_lib.geometry_index(world, origin, shape)
+    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
     result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds)
-    return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
+    return KnownMap(
+        free=free, dist=result.dist, origin=origin, converged=result.converged, index=index
+    )
 
 
 def los_samples(cfg: Config) -> int:

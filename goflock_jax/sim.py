@@ -236,14 +236,20 @@ def rollout_scan(
     return _trajectory(records, final.converged)
 
 
+def scenario_loop(cfg: Config) -> str:
+    """``Config.scenario_loop`` resolved: "auto" is "map" for the depth pipeline on the CPU
+    (one scenario's maps stay in cache) and "vmap" otherwise, on accelerators always (a map
+    would run the scenarios one after another on a device built for wide batches)."""
+    if cfg.scenario_loop != "auto":
+        return cfg.scenario_loop
+    return "map" if cfg.perception == "depth" and jax.default_backend() == "cpu" else "vmap"
+
+
 def over_scenarios(cfg: Config, fn, *xs):
     """``fn`` applied to every row of the stacked arguments ``xs`` (leading axis B), as
     ``Config.scenario_loop`` says: one ``vmap`` or a ``lax.map`` (scenarios one after another).
     Each scenario's computation is the same either way, so the results are equal bit for bit."""
-    loop = cfg.scenario_loop
-    if loop == "auto":
-        loop = "map" if cfg.perception == "depth" else "vmap"
-    if loop == "map":
+    if scenario_loop(cfg) == "map":
         return jax.lax.map(lambda x: fn(*x), xs)
     return jax.vmap(fn)(*xs)
 

@@ -41,13 +41,14 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax.types import World
+from goflock_jax.types import World, pytree_dataclass
 
 FAR = 1e6  # distance reported when no valid primitive exists; far-away placeholder offset
 PAD_CENTER = 1e4  # where padding primitives are parked
@@ -749,6 +750,183 @@ def nearest_obstacle_point(world: World, p) -> tuple[jax.Array, jax.Array]:
     return jnp.where(dist >= FAR, far, pts[k]), dist
 
 
+# --------------------------------------------------------------------------------------------
+# Candidate index: the same exact queries against a few primitives per cell
+# --------------------------------------------------------------------------------------------
+
+INDEX_CELL = 1.0  # edge of a candidate-index cell (m)
+INDEX_SLOTS = 8  # candidate slots per primitive kind and cell (at most the kind's capacity)
+_INDEX_MARGIN = 0.01  # m: bounds widened by far more than float32 round-off of the distances
+
+
+@pytree_dataclass
+class GeometryIndex:
+    """Candidate primitives of one world per cell of a regular grid (`geometry_index`).
+
+    origin         f32[3]          min corner of the grid; cell (i, j, k) spans
+                                   [origin + (i, j, k) * cell, + cell), cell = ``INDEX_CELL``
+    box, cyl, ell  int32[G.., S]   candidate indices of each kind, ascending (S slots per kind)
+    box_ok, ...    bool[G.., S]    the slot holds a candidate
+    exact          bool[Gx,Gy,Gz]  every primitive that can be nearest a point of the cell is a
+                                   candidate (False where a kind has more than S)
+    """
+
+    origin: jax.Array
+    box: jax.Array
+    box_ok: jax.Array
+    cyl: jax.Array
+    cyl_ok: jax.Array
+    ell: jax.Array
+    ell_ok: jax.Array
+    exact: jax.Array
+
+
+def _primitive_boxes(world: World):
+    """Per primitive (boxes, cylinders, ellipsoids concatenated): an axis-aligned box around it
+    (centre, half-size) and one inside it (centre, half-size), and the valid mask."""
+    cs, sn = jnp.abs(jnp.cos(world.box_yaw)), jnp.abs(jnp.sin(world.box_yaw))
+    h = 0.5 * world.box_size
+    box_out = jnp.stack([cs * h[:, 0] + sn * h[:, 1], sn * h[:, 0] + cs * h[:, 1], h[:, 2]], -1)
+    # A yawed rectangle holds the disc of its smaller half-side, which holds the axis-aligned
+    # square of half-side r / sqrt 2 (0.7 < 1 / sqrt 2); an ellipsoid holds the box of its
+    # semi-axes / sqrt 3 (0.57 < 1 / sqrt 3).
+    box_in_xy = 0.7 * jnp.minimum(h[:, 0], h[:, 1])
+    box_in = jnp.stack([box_in_xy, box_in_xy, h[:, 2]], -1)
+    r = world.cyl_radius
+    zc, hz = 0.5 * (world.cyl_z[:, 0] + world.cyl_z[:, 1]), 0.5 * (world.cyl_z[:, 1] - world.cyl_z[:, 0])
+    cyl_c = jnp.concatenate([world.cyl_center, zc[:, None]], -1)
+    cyl_out = jnp.stack([r, r, hz], -1)
+    cyl_in = jnp.stack([0.7 * r, 0.7 * r, hz], -1)
+    centre = jnp.concatenate([world.box_center, cyl_c, world.ell_center])
+    outer = jnp.concatenate([box_out, cyl_out, world.ell_radii])
+    inner = jnp.concatenate([box_in, cyl_in, 0.57 * world.ell_radii])
+    valid = jnp.concatenate([world.box_mask, world.cyl_mask, world.ell_mask])
+    return centre, outer, inner, valid
+
+
+def _cell_candidates(centre, outer, inner, valid, c, half):
+    """bool[K]: primitives that may be nearest some point of the cell (centre c, half-edge half).
+
+    For a point q of the cell, primitive j's signed distance is at least the distance from the
+    cell to j's outer box (LB_j; q is outside j when that is > 0) and at most q's distance to
+    j's inner box (<= UB_j, its largest over the cell). A primitive with LB_j > min_i UB_i is
+    farther from every point of the cell than the primitive that attains min_i UB_i: it is
+    never the nearest and never ties with it.
+    """
+    lb = _safe_norm(jnp.maximum(jnp.abs(c - centre) - outer - half, 0.0)) - _INDEX_MARGIN
+    ub = _safe_norm(jnp.maximum(jnp.abs(c - centre) + half - inner, 0.0)) + _INDEX_MARGIN
+    min_ub = jnp.min(jnp.where(valid, ub, jnp.inf))
+    return valid & (lb <= min_ub)
+
+
+def index_shape(bounds_shape: tuple[int, int, int], grid_cell: float) -> tuple[int, int, int]:
+    """Index grid covering a planner grid of ``bounds_shape`` cells of ``grid_cell`` m."""
+    return tuple(int(math.ceil(n * grid_cell / INDEX_CELL - 1e-6)) for n in bounds_shape)
+
+
+def geometry_index(world: World, origin, shape: tuple[int, int, int]) -> GeometryIndex:
+    """Candidate index of ``world`` over ``shape`` (static) cells of ``INDEX_CELL`` m from
+    ``origin`` f32[3]. Queries outside it, or in a cell that is not ``exact``, fall back to all
+    primitives, so the indexed queries equal the exhaustive ones everywhere."""
+    origin = jnp.asarray(origin, jnp.float32)
+    nb, nc, ne = world_capacity(world)
+    slots = [min(INDEX_SLOTS, n) for n in (nb, nc, ne)]
+    centre, outer, inner, valid = _primitive_boxes(world)
+    half = jnp.float32(0.5 * INDEX_CELL)
+    nx, ny, nz = (int(n) for n in shape)
+    jj, kk = jnp.meshgrid(jnp.arange(ny), jnp.arange(nz), indexing="ij")
+    yz = jnp.stack([jj.ravel(), kk.ravel()], -1).astype(jnp.float32)
+
+    def cell(c):
+        cand = _cell_candidates(centre, outer, inner, valid, c, half)
+        out, exact = [], jnp.array(True)
+        for flags, n_slots in zip(jnp.split(cand, [nb, nb + nc]), slots, strict=True):
+            # the first n_slots flagged indices, ascending: one first-True search per slot
+            idx, ok, left = [], [], flags
+            for _ in range(n_slots):
+                k = jnp.argmax(left)
+                idx.append(k)
+                ok.append(left[k])
+                left = left & (jnp.arange(flags.shape[0]) != k)
+            out += [jnp.stack(idx).astype(jnp.int32), jnp.stack(ok)]
+            exact = exact & ~jnp.any(left)
+        return (*out, exact)
+
+    def slab(i):
+        idx = jnp.concatenate([jnp.full((ny * nz, 1), i, jnp.float32), yz], -1)
+        res = jax.vmap(cell)(origin + (idx + 0.5) * INDEX_CELL)
+        return jax.tree_util.tree_map(lambda x: x.reshape(ny, nz, *x.shape[1:]), res)
+
+    fields = jax.lax.map(slab, jnp.arange(nx, dtype=jnp.float32))
+    return GeometryIndex(origin, *fields)
+
+
+def _kind_primitives(world: World, index_slots, p):
+    """`_primitives` of the sub-world made of the primitives in ``index_slots`` = (box, box_ok,
+    cyl, cyl_ok, ell, ell_ok) slot arrays (empty slots masked): signed distances [S] and
+    nearest points [S, 3], in the order of `_primitives` (ascending within a kind)."""
+    box, box_ok, cyl, cyl_ok, ell, ell_ok = index_slots
+    sub = World(
+        box_center=world.box_center[box], box_size=world.box_size[box],
+        box_yaw=world.box_yaw[box], box_mask=box_ok & world.box_mask[box],
+        cyl_center=world.cyl_center[cyl], cyl_radius=world.cyl_radius[cyl],
+        cyl_z=world.cyl_z[cyl], cyl_mask=cyl_ok & world.cyl_mask[cyl],
+        ell_center=world.ell_center[ell], ell_radii=world.ell_radii[ell],
+        ell_mask=ell_ok & world.ell_mask[ell],
+        bounds=world.bounds, starts=world.starts, goal=world.goal,
+    )  # fmt: skip
+    return _primitives(sub, p)
+
+
+def _slots_of_nearest(world: World, p, like):
+    """Slot arrays shaped as ``like`` holding only the primitive nearest ``p`` (first on ties)
+    among all of them: the exhaustive answer, as candidates."""
+    sd, _ = _primitives(world, p)
+    k = jnp.argmin(sd)
+    nb, nc, _ = world_capacity(world)
+    out = []
+    for lo, n, (idx, ok) in zip((0, nb, nb + nc), world_capacity(world), zip(like[::2], like[1::2])):
+        mine = (k >= lo) & (k < lo + n)
+        out += [jnp.zeros_like(idx).at[0].set(jnp.where(mine, k - lo, 0).astype(idx.dtype)),
+                jnp.zeros_like(ok).at[0].set(mine)]  # fmt: skip
+    return tuple(out)
+
+
+def _indexed_slots(world: World, index: GeometryIndex, p):
+    """The candidate slots of the cell holding ``p``; where that cell is outside the index or
+    not exact, the exhaustive nearest primitive instead (a while loop of 0 or 1 rounds: under
+    vmap it runs only when some row needs it). Integer slots only: no gradient flows here."""
+    p = jax.lax.stop_gradient(p)
+    shape = index.exact.shape
+    ci = jnp.floor((p - index.origin) / INDEX_CELL).astype(jnp.int32)
+    inside = jnp.all((ci >= 0) & (ci < jnp.asarray(shape)))
+    ci = jnp.clip(ci, 0, jnp.asarray(shape) - 1)
+    at = (ci[0], ci[1], ci[2])
+    slots = tuple(
+        getattr(index, f)[at] for f in ("box", "box_ok", "cyl", "cyl_ok", "ell", "ell_ok")
+    )
+    exact = inside & index.exact[at]
+
+    def exhaustive(state):
+        _, slots, rounds = state
+        # p * 1.0, written so that XLA cannot see that it does not change from round to round:
+        # a loop-invariant body would be hoisted out of the loop and run every time.
+        q = p * (1.0 + 0.0 * rounds.astype(p.dtype))
+        return jnp.array(True), _slots_of_nearest(world, q, slots), rounds + 1
+
+    state = (exact, slots, jnp.int32(0))
+    return jax.lax.while_loop(lambda state: ~state[0], exhaustive, state)[1]
+
+
+def signed_distance_indexed(world: World, index: GeometryIndex, p) -> jax.Array:
+    """`signed_distance` through the candidate index: the minimum over the primitives that can
+    be nearest, each by the same float32 formula, so the same value (XLA may round a fused
+    multiply-add of the formula differently in another compiled context: 1 ulp at most seen)."""
+    p = jnp.asarray(p, jnp.float32)
+    sd, _ = _kind_primitives(world, _indexed_slots(world, index, p), p)
+    return jnp.min(sd)
+
+
 def _project_to_segment(q, a, ab, len2):
     t = jnp.dot(q - a, ab) / jnp.where(len2 > 0, len2, 1.0)
     return a + jnp.clip(t, 0.0, 1.0) * ab
@@ -791,9 +969,15 @@ def known_grid_origin(world: World) -> jax.Array:
     return world.bounds[..., 0, :]
 
 
-def rasterize(world: World, origin, cell, shape: tuple[int, int, int], inflate) -> jax.Array:
+def rasterize(
+    world: World, origin, cell, shape: tuple[int, int, int], inflate, index: GeometryIndex = None
+) -> jax.Array:
     """bool[X, Y, Z]: cell (i, j, k) is occupied when the signed distance at its centre
-    ``origin + (idx + 0.5) * cell`` is < ``inflate``. ``shape`` is static; one x-slab at a time."""
+    ``origin + (idx + 0.5) * cell`` is < ``inflate``. ``shape`` is static; one x-slab at a time.
+    With a `geometry_index` of the world the distances run through it: the same occupancy
+    (tested; only a centre within float32 rounding of ``inflate`` could differ), about 8x fewer
+    primitive evaluations on the pillar field."""
+    distance = signed_distance if index is None else partial(signed_distance_indexed, index=index)
     nx, ny, nz = (int(n) for n in shape)
     origin = jnp.asarray(origin, jnp.float32)
     cell = jnp.asarray(cell, jnp.float32)
@@ -804,7 +988,7 @@ def rasterize(world: World, origin, cell, shape: tuple[int, int, int], inflate) 
     def slab(i):
         idx = jnp.concatenate([jnp.full((ny * nz, 1), i, jnp.float32), yz], -1)
         pts = origin + (idx + 0.5) * cell
-        sd = jax.vmap(lambda q: signed_distance(world, q))(pts)
+        sd = jax.vmap(lambda q: distance(world, p=q))(pts)
         return (sd < inflate).reshape(ny, nz)
 
     return jax.lax.map(slab, jnp.arange(nx, dtype=jnp.float32))
