@@ -59,9 +59,8 @@ class Config:
     scenario_loop       how a batch of scenarios is evaluated: vmap (all at once, best for the
                         light known-map pipeline) | map (one after another: each scenario's
                         voxel maps stay in cache and it stops when it ends, 1.1-1.5x faster
-                        for depth) | auto (map for depth perception on the CPU, else vmap:
-                        on a GPU/TPU always vmap). Results are
-                        the same bit for bit.
+                        for depth) | auto (map for depth perception on the CPU, else vmap;
+                        vmap on a GPU/TPU). Results are the same bit for bit.
     depth perception (goflock_jax.depth_perception; voxel edge = grid_cell):
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
     map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone

@@ -793,7 +793,8 @@ def _primitive_boxes(world: World):
     box_in_xy = 0.7 * jnp.minimum(h[:, 0], h[:, 1])
     box_in = jnp.stack([box_in_xy, box_in_xy, h[:, 2]], -1)
     r = world.cyl_radius
-    zc, hz = 0.5 * (world.cyl_z[:, 0] + world.cyl_z[:, 1]), 0.5 * (world.cyl_z[:, 1] - world.cyl_z[:, 0])
+    z0, z1 = world.cyl_z[:, 0], world.cyl_z[:, 1]
+    zc, hz = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
     cyl_c = jnp.concatenate([world.cyl_center, zc[:, None]], -1)
     cyl_out = jnp.stack([r, r, hz], -1)
     cyl_in = jnp.stack([0.7 * r, 0.7 * r, hz], -1)
@@ -883,12 +884,14 @@ def _slots_of_nearest(world: World, p, like):
     among all of them: the exhaustive answer, as candidates."""
     sd, _ = _primitives(world, p)
     k = jnp.argmin(sd)
-    nb, nc, _ = world_capacity(world)
+    nb, nc, ne = world_capacity(world)
     out = []
-    for lo, n, (idx, ok) in zip((0, nb, nb + nc), world_capacity(world), zip(like[::2], like[1::2])):
+    for lo, n, idx, ok in zip((0, nb, nb + nc), (nb, nc, ne), like[::2], like[1::2], strict=True):
         mine = (k >= lo) & (k < lo + n)
-        out += [jnp.zeros_like(idx).at[0].set(jnp.where(mine, k - lo, 0).astype(idx.dtype)),
-                jnp.zeros_like(ok).at[0].set(mine)]  # fmt: skip
+        out += [
+            jnp.zeros_like(idx).at[0].set(jnp.where(mine, k - lo, 0).astype(idx.dtype)),
+            jnp.zeros_like(ok).at[0].set(mine),
+        ]
     return tuple(out)
 
 
@@ -920,8 +923,9 @@ def _indexed_slots(world: World, index: GeometryIndex, p):
 
 def signed_distance_indexed(world: World, index: GeometryIndex, p) -> jax.Array:
     """`signed_distance` through the candidate index: the minimum over the primitives that can
-    be nearest, each by the same float32 formula, so the same value (XLA may round a fused
-    multiply-add of the formula differently in another compiled context: 1 ulp at most seen)."""
+    be nearest, each by the same float32 formula, so the same value up to XLA's rounding: it may
+    contract a multiply-add of the formula differently in another compiled program (within 2
+    float32 ulps, tested)."""
     p = jnp.asarray(p, jnp.float32)
     sd, _ = _kind_primitives(world, _indexed_slots(world, index, p), p)
     return jnp.min(sd)

@@ -1,0 +1,121 @@
+"""The candidate index of a world's primitives (world.geometry_index) and the known-map speed-ups:
+the index holds the nearest primitive of every point (NumPy float64 reference), the indexed
+distances and rasterisation equal the exhaustive ones, the known-map pipeline with the index
+equals the exhaustive one bit for bit, and scenario_loop "auto" picks vmap on accelerators."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from goflock_jax import perception, sim
+from goflock_jax import world as world_lib
+from goflock_jax.params import Config, make_params
+
+SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
+
+
+@pytest.fixture(scope="module", params=SCENES, ids=[s for s, _ in SCENES])
+def world_and_index(request):
+    name, seed = request.param
+    world = world_lib.SCENARIOS[name](seed)
+    shape = world_lib.index_shape(world_lib.SCENARIO_GRID[name], 0.5)
+    build = jax.jit(lambda w: world_lib.geometry_index(w, world_lib.known_grid_origin(w), shape))
+    return name, world, build(world)
+
+
+def _points(world, n, seed, margin=0.0):
+    lo, hi = (np.asarray(b, np.float64) for b in world.bounds)
+    return np.random.default_rng(seed).uniform(lo - margin, hi + margin, (n, 3)).astype(np.float32)
+
+
+def test_every_cell_holds_the_nearest_primitive_float64(world_and_index):
+    """At random points the primitive nearest in float64 (NumPy, independent of the JAX code) is
+    among the candidates of the point's cell, and every cell of these worlds is exact."""
+    _, world, index = world_and_index
+    assert bool(jnp.all(index.exact))
+    pts = _points(world, 3000, 0)
+    per = world_lib.np_primitive_distances(world, pts)
+    kinds = [("box", "box_mask", "box", "box_ok"), ("cylinder", "cyl_mask", "cyl", "cyl_ok"),
+             ("ellipsoid", "ell_mask", "ell", "ell_ok")]  # fmt: skip
+    best = np.full(len(pts), np.inf)
+    best_kind = np.zeros(len(pts), int)
+    best_idx = np.zeros(len(pts), int)
+    for k, (kind, mask, _, _) in enumerate(kinds):
+        d = per[kind]
+        if d.shape[1]:
+            valid = np.flatnonzero(np.asarray(getattr(world, mask)))
+            j = np.argmin(d, 1)
+            closer = d[np.arange(len(pts)), j] < best
+            best = np.where(closer, d[np.arange(len(pts)), j], best)
+            best_kind = np.where(closer, k, best_kind)
+            best_idx = np.where(closer, valid[j], best_idx)
+    cells = np.floor((pts - np.asarray(index.origin)) / world_lib.INDEX_CELL).astype(int)
+    inside = np.all((cells >= 0) & (cells < np.asarray(index.exact.shape)), 1)
+    assert inside.mean() > 0.95
+    for p in np.flatnonzero(inside):
+        _, _, slots, ok = kinds[best_kind[p]]
+        at = tuple(cells[p])
+        cand = np.asarray(getattr(index, slots)[at])[np.asarray(getattr(index, ok)[at])]
+        assert best_idx[p] in cand, (pts[p], best_kind[p], best_idx[p], cand)
+
+
+def test_indexed_distance_equals_exhaustive_inside_outside_and_on_fallback(world_and_index):
+    """Points inside the index, outside it (the exhaustive fallback) and an index whose cells are
+    all marked inexact (fallback everywhere): the same signed distances as `signed_distance`."""
+    _, world, index = world_and_index
+    pts = jnp.asarray(_points(world, 2000, 1, margin=3.0))
+    want = jax.jit(jax.vmap(lambda p: world_lib.signed_distance(world, p)))(pts)
+    indexed = jax.jit(jax.vmap(world_lib.signed_distance_indexed, (None, None, 0)))
+    no_cell = dataclasses.replace(index, exact=jnp.zeros_like(index.exact))
+    for idx in (index, no_cell):
+        got = indexed(world, idx, pts)
+        # the same formula on the same primitive; XLA may round a fused multiply-add of it
+        # differently in another compiled program (up to ~10 % of these points by 1-2 ulp):
+        # allow 2 float32 ulps of the coordinates (< 64 m)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=2 * 2**-18)
+
+
+def test_indexed_rasterisation_equals_exhaustive(world_and_index):
+    name, world, index = world_and_index
+    shape = world_lib.SCENARIO_GRID[name]
+    origin = world_lib.known_grid_origin(world)
+    for inflate in (0.3 + 0.5 * 3**0.5 / 2, 1.0):
+        want = jax.jit(lambda w, i=inflate: world_lib.rasterize(w, origin, 0.5, shape, i))(world)
+        got = jax.jit(lambda w, x, i=inflate: world_lib.rasterize(w, origin, 0.5, shape, i, x))(
+            world, index
+        )
+        assert bool(jnp.array_equal(got, want)) and 0 < int(want.sum()) < want.size
+
+
+@pytest.mark.parametrize("name,n", [("pillars", 16), ("wall", 8)])
+def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, n):
+    """A batch of known-map rollouts with the candidate index equals the exhaustive reference
+    (every query over all padded primitives) bit for bit."""
+    cfg = Config(grid_shape=world_lib.SCENARIO_GRID[name], t_max=4.0)
+    params = make_params()
+    worlds = world_lib.scenario_batch(name, range(40, 40 + n))
+    keys = jax.random.split(jax.random.key(3), n)
+    runs = {}
+    for indexed in (True, False):
+        monkeypatch.setattr(perception, "INDEXED_GEOMETRY", indexed)
+        runs[indexed] = jax.jit(
+            lambda w, k: jax.vmap(lambda w1, k1: sim.rollout(params, cfg, w1, k1))(w, k)
+        )(worlds, keys)
+    assert runs[True].pos.shape == (n, cfg.n_ticks, 9, 3)
+    for field in ("pos", "vel", "active", "min_interagent", "min_obstacle", "w1"):
+        a, b = np.asarray(getattr(runs[True], field)), np.asarray(getattr(runs[False], field))
+        assert a.tobytes() == b.tobytes(), field
+    assert bool(jnp.any(jnp.abs(runs[True].pos[:, -1] - worlds.starts) > 1.0))
+
+
+@pytest.mark.parametrize("backend", ["gpu", "tpu", "cpu"])
+def test_scenario_loop_auto_is_vmap_on_accelerators(monkeypatch, backend):
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    depth, known = Config(perception="depth"), Config(perception="known")
+    assert sim.scenario_loop(known) == "vmap"
+    assert sim.scenario_loop(depth) == ("map" if backend == "cpu" else "vmap")
+    for loop in ("map", "vmap"):
+        assert sim.scenario_loop(dataclasses.replace(depth, scenario_loop=loop)) == loop
