@@ -1,0 +1,245 @@
+"""Benchmark the known-map pipeline (perception="known": exact geometry, wavefront once, w1 per
+perception tick, APF + point mass) against its floor.
+
+    python bench/known.py [--batches 1,64,256] [--scenarios pillars,wall] [--t-max 20]
+                          [--devices 2] [--no-reference] [--json FILE]
+
+Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch size:
+
+* drone-seconds simulated per wall-clock second of the studies' chunk runner
+  (``parallel.chunk_runner``, the batch split over ``--devices`` host devices), timed on the call
+  after the first (drone-seconds = 9 x the simulated time of every scenario until it ends or
+  ``--t-max``); compile time (first call minus a timed call);
+* at the largest batch, the same with the exhaustive geometry queries
+  (``perception.INDEXED_GEOMETRY = False``: every query over all padded primitives), measured
+  in the same run, and their ratio;
+* stage shares at batch 64 (one device, jitted stage functions vmapped over the batch, on the
+  drones' states after 2 s of flight): building the known map (rasterise + wavefront, once per
+  scenario, spread over the flight's perception periods), one perception update (w1, w2,
+  w3/w4), the 6 navigation ticks of a perception period (APF + point mass + the per-tick
+  distances);
+* the floor: the APF + point-mass tick alone with a given Percept, drone-steps per second, at
+  9 drones x 256 scenarios over ``--devices`` devices;
+* peak resident memory (``ru_maxrss``), the CPU model and the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import time
+
+
+def _parse():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", default="1,64,256")
+    ap.add_argument("--scenarios", default="pillars,wall")
+    ap.add_argument("--t-max", type=float, default=20.0, help="simulated seconds per rollout")
+    ap.add_argument("--devices", type=int, default=2, help="host devices (cores) to shard over")
+    ap.add_argument("--no-reference", action="store_true", help="skip the exhaustive run")
+    ap.add_argument("--json", default=None, metavar="FILE")
+    return ap.parse_args()
+
+
+ARGS = _parse() if __name__ == "__main__" else None
+if ARGS is not None and ARGS.devices > 1:
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
+    )
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+from goflock_jax import apf, parallel, perception, sim  # noqa: E402
+from goflock_jax import world as world_lib  # noqa: E402
+from goflock_jax.dynamics import point_mass_step  # noqa: E402
+from goflock_jax.params import Config, make_params  # noqa: E402
+
+N_AGENTS = 9
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _timed(fn, *args):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t
+
+
+def config(scenario: str, t_max: float) -> Config:
+    return Config(grid_shape=world_lib.SCENARIO_GRID[scenario], t_max=t_max)
+
+
+def pipeline_rate(scenario: str, batch: int, t_max: float, devices: int) -> dict:
+    """Drone-s per wall-s of the chunk runner on ``batch`` scenarios (seeds 0..batch-1)."""
+    cfg = config(scenario, t_max)
+    params = make_params()
+    n_dev = min(devices, batch)
+    padded = parallel.padded_chunk(batch, n_dev)
+    worlds = world_lib.scenario_batch(scenario, [i % batch for i in range(padded)])
+    keys = jax.random.split(jax.random.key(0), padded)
+    parallel.chunk_runner.cache_clear()
+    run = parallel.chunk_runner(cfg, n_dev)
+    (_, traj), first = _timed(run, params, worlds, keys)
+    (_, traj), wall = _timed(run, params, worlds, keys)
+    drone_s = float(np.asarray(traj.active)[:batch].sum()) * cfg.dt * N_AGENTS
+    return {
+        "batch": batch, "devices": n_dev, "drone_seconds": drone_s, "wall_s": wall,
+        "drone_seconds_per_second": drone_s / wall, "compile_s": max(first - wall, 0.0),
+    }  # fmt: skip
+
+
+def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
+    """Seconds per call of each stage, vmapped over ``batch`` scenarios on one device."""
+    cfg = config(scenario, t_max)
+    params = make_params()
+    worlds = world_lib.scenario_batch(scenario, range(batch))
+    keys = jax.random.split(jax.random.key(0), batch)
+    build = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))
+    known, _ = _timed(build, worlds)
+    _, t_build = _timed(build, worlds)
+    warm = dataclass_replace(cfg, t_max=2.0)
+    traj = jax.jit(jax.vmap(lambda w, k, s: sim.rollout(params, warm, w, k, s)))(
+        worlds, keys, known
+    )
+    pos, vel = traj.pos[:, -1], traj.vel[:, -1]
+    update = jax.jit(jax.vmap(lambda w, s, p: perception.flock_percepts(cfg, w, s, p)))
+    percepts, _ = _timed(update, worlds, known, pos)
+    _, t_update = _timed(update, worlds, known, pos)
+
+    def ticks(w, p, v, pc):
+        def tick(c, _):
+            p, v = c
+            cmd = apf.flock_velocities(
+                params, cfg.controller, cfg.n_neighbours, p, v, pc, w.goal, cfg=cfg
+            )
+            p, v = point_mass_step(p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel)
+            d = sim.min_pairwise_distance(p) + sim.min_obstacle_distance(w, p)
+            return (p, v), d
+
+        return jax.lax.scan(tick, (p, v), None, length=cfg.perception_period)
+
+    period = jax.jit(jax.vmap(ticks))
+    _timed(period, worlds, pos, vel, percepts)
+    _, t_ticks = _timed(period, worlds, pos, vel, percepts)
+    periods = cfg.n_ticks / cfg.perception_period
+    per_period = {"build": t_build / periods, "perception": t_update, "ticks": t_ticks}
+    total = sum(per_period.values())
+    return {
+        "batch": batch,
+        "seconds_per_call": {"build": t_build, "perception_update": t_update,
+                             "ticks_of_one_period": t_ticks},  # fmt: skip
+        "share": {k: v / total for k, v in per_period.items()},
+        "us_per_drone_update": {
+            "perception_update": t_update / (batch * N_AGENTS) * 1e6,
+            "tick": t_ticks / (batch * N_AGENTS * cfg.perception_period) * 1e6,
+            "build_per_scenario_ms": t_build / batch * 1e3,
+        },
+    }
+
+
+def dataclass_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> dict:
+    """Drone-steps per second of the APF + point-mass tick alone, with a fixed Percept."""
+    cfg = config(scenario, 20.0)
+    params = make_params()
+    worlds = world_lib.scenario_batch(scenario, range(batch))
+    known = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))(worlds)
+    pos0 = worlds.starts
+    percepts = jax.jit(jax.vmap(lambda w, s, p: perception.flock_percepts(cfg, w, s, p)))(
+        worlds, known, pos0
+    )
+
+    def run_local(pos, goal, pc):
+        def one(p, g, pc):
+            def tick(c, _):
+                p, v = c
+                cmd = apf.flock_velocities(
+                    params, cfg.controller, cfg.n_neighbours, p, v, pc, g, cfg=cfg
+                )
+                return point_mass_step(
+                    p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel
+                ), None
+
+            (p, v), _ = jax.lax.scan(tick, (p, jnp.zeros_like(p)), None, length=n_ticks)
+            return p
+
+        return jax.vmap(one)(pos, goal, pc)
+
+    mesh = Mesh(np.array(jax.local_devices()[:devices]), ("s",))
+    fn = jax.jit(
+        jax.shard_map(run_local, mesh=mesh, in_specs=P("s"), out_specs=P("s"), check_vma=False)
+    )
+    _timed(fn, pos0, worlds.goal, percepts)
+    _, wall = _timed(fn, pos0, worlds.goal, percepts)
+    steps = batch * N_AGENTS * n_ticks
+    return {"batch": batch, "devices": devices, "drone_steps_per_second": steps / wall}
+
+
+def main():
+    a = ARGS
+    out = {
+        "cpu": cpu_model(), "cores": os.cpu_count(), "load_before": os.getloadavg(),
+        "jax": jax.__version__, "backend": jax.default_backend(), "devices": a.devices,
+        "t_max": a.t_max, "n_agents": N_AGENTS, "pipeline": {}, "reference": {},
+    }  # fmt: skip
+    batches = [int(b) for b in a.batches.split(",")]
+    for scenario in a.scenarios.split(","):
+        rows = []
+        for b in batches:
+            r = pipeline_rate(scenario, b, a.t_max, a.devices)
+            rows.append(r)
+            print(f"{scenario} batch {b}: {r['drone_seconds_per_second']:.0f} drone-s/s "
+                  f"(compile {r['compile_s']:.1f} s)", flush=True)  # fmt: skip
+        out["pipeline"][scenario] = rows
+        if not a.no_reference:
+            perception.INDEXED_GEOMETRY = False
+            try:
+                ref = pipeline_rate(scenario, batches[-1], a.t_max, a.devices)
+            finally:
+                perception.INDEXED_GEOMETRY = True
+            ref["speedup_of_index"] = rows[-1]["drone_seconds_per_second"] / ref[
+                "drone_seconds_per_second"
+            ]
+            out["reference"][scenario] = ref
+            print(f"{scenario} batch {batches[-1]} exhaustive geometry: "
+                  f"{ref['drone_seconds_per_second']:.0f} drone-s/s "
+                  f"(index: {ref['speedup_of_index']:.2f}x)", flush=True)  # fmt: skip
+    out["stages"] = {s: stage_shares(s, 64, a.t_max) for s in a.scenarios.split(",")}
+    print("stages", json.dumps(out["stages"], indent=1), flush=True)
+    out["floor"] = floor_rate("pillars", 256, a.devices)
+    print(f"floor: {out['floor']['drone_steps_per_second'] / 1e6:.2f} M drone-steps/s", flush=True)
+    best = out["pipeline"].get("pillars", [{}])[-1]
+    out["drone_seconds_per_second"] = best.get("drone_seconds_per_second")
+    out["floor_drone_seconds_per_second"] = out["floor"]["drone_steps_per_second"] / Config().nav_hz
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["load_after"] = os.getloadavg()
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+            f.write("\n")
+
+
+if __name__ == "__main__":
+    main()
