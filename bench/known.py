@@ -143,8 +143,11 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     total = sum(per_period.values())
     return {
         "batch": batch,
-        "seconds_per_call": {"build": t_build, "perception_update": t_update,
-                             "ticks_of_one_period": t_ticks},  # fmt: skip
+        "seconds_per_call": {
+            "build": t_build,
+            "perception_update": t_update,
+            "ticks_of_one_period": t_ticks,
+        },  # fmt: skip
         "share": {k: v / total for k, v in per_period.items()},
         "us_per_drone_update": {
             "perception_update": t_update / (batch * N_AGENTS) * 1e6,
@@ -219,9 +222,9 @@ def main():
                 ref = pipeline_rate(scenario, batches[-1], a.t_max, a.devices)
             finally:
                 perception.INDEXED_GEOMETRY = True
-            ref["speedup_of_index"] = rows[-1]["drone_seconds_per_second"] / ref[
-                "drone_seconds_per_second"
-            ]
+            ref["speedup_of_index"] = (
+                rows[-1]["drone_seconds_per_second"] / ref["drone_seconds_per_second"]
+            )
             out["reference"][scenario] = ref
             print(f"{scenario} batch {batches[-1]} exhaustive geometry: "
                   f"{ref['drone_seconds_per_second']:.0f} drone-s/s "

@@ -30,20 +30,18 @@ class KnownMap:
     origin     f32[3]       world position of the grid's corner (cell (0,0,0) spans
                             [origin, origin + cell))
     converged  bool[]       the wavefront reached its fixed point within Config.wavefront_rounds
-    index      world.GeometryIndex  candidate primitives per 1 m cell (None when
-                            INDEXED_GEOMETRY is off): the rasterisation evaluates a few
-                            primitives per cell instead of all, with the same occupancy
     """
 
     free: jax.Array
     dist: jax.Array
     origin: jax.Array
     converged: jax.Array
-    index: world_lib.GeometryIndex
 
 
-# Exact geometry queries through a per-cell candidate index (`world.geometry_index`); False
-# runs the exhaustive queries over every padded primitive (the reference the tests compare to).
+# Rasterise through a per-cell candidate index of the primitives (`world.geometry_index`: the
+# same occupancy, a few primitives per cell instead of all); False evaluates every padded
+# primitive at every cell (the reference the tests compare to). The index is not kept in the
+# KnownMap: the rollout's loops would carry (and under vmap select) it every period.
 INDEXED_GEOMETRY = True
 
 
@@ -64,9 +62,7 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
     result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds)
-    return KnownMap(
-        free=free, dist=result.dist, origin=origin, converged=result.converged, index=index
-    )
+    return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
 
 
 def los_samples(cfg: Config) -> int:
