@@ -38,6 +38,13 @@ class KnownMap:
     converged: jax.Array
 
 
+# Rasterise through a per-cell candidate index of the primitives (`world.geometry_index`: the
+# same occupancy, a few primitives per cell instead of all); False evaluates every padded
+# primitive at every cell (the reference the tests compare to). The index is not kept in the
+# KnownMap: the rollout's loops would carry (and under vmap select) it every period.
+INDEXED_GEOMETRY = True
+
+
 def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     """Rasterise the world over its bounds, inflate by δ, plan from the goal once."""
     origin = world_lib.known_grid_origin(world)
@@ -46,7 +53,11 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     # would be after inflation by δ. Every point of a free cell then keeps at least δ clearance.
     half_diagonal = 0.5 * cfg.grid_cell * 3**0.5
     inflate = jax.lax.stop_gradient(params.delta) + half_diagonal
-    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate)
+    index = None
+    if INDEXED_GEOMETRY:
+        shape = world_lib.index_shape(cfg.grid_shape, cfg.grid_cell)
+        index = world_lib.geometry_index(world, origin, shape)
+    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
