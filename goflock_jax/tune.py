@@ -68,7 +68,14 @@ from goflock_jax.checks import check_params
 from goflock_jax.extras import require
 from goflock_jax.params import Config, make_params, params_to_dict, validate_config
 from goflock_jax.sim import initial_perception, rollout, rollout_scan
-from goflock_jax.types import PARAM_DEFAULTS, Params, Trajectory, World, pytree_dataclass
+from goflock_jax.types import (
+    PARAM_DEFAULTS,
+    Params,
+    Trajectory,
+    World,
+    pytree_dataclass,
+    replace,
+)
 
 METHODS = ("grad", "cmaes", "snes", "openes")
 ES_METHODS = METHODS[1:]
@@ -90,6 +97,11 @@ class Objective:
     tau_ref          τ_ref (m): the spacing the flock should keep (paper: τ = 3 m)
     band             b (m): half width of the free spacing band around τ_ref
     align_eps        softening of the speeds in A (m/s)
+    w_collision      penalty per scenario with a collision (an obstacle or another drone's
+                     centre within collision_radius of a drone's centre, at any tick): 25, so
+                     one collision in a batch of B costs 25/B, more than the whole progress
+                     P can gain on it (P ≤ 1 per scenario; tuning gains ~0.1). A step of the
+                     exact rollout: zero pathwise gradient; the smoothed estimator sees it.
     """
 
     w_progress: float = 1.0
@@ -102,6 +114,8 @@ class Objective:
     tau_ref: float = PARAM_DEFAULTS["tau"]
     band: float = 1.0
     align_eps: float = 0.1
+    w_collision: float = 25.0
+    collision_radius: float = 0.30
 
 
 @pytree_dataclass
@@ -114,6 +128,7 @@ class LossTerms:
     interagent: jax.Array
     spacing: jax.Array
     alignment: jax.Array
+    collision: jax.Array
 
 
 TERM_NAMES = tuple(f.name for f in dataclasses.fields(LossTerms))
@@ -151,11 +166,13 @@ def trajectory_loss(objective: Objective, world: World, traj: Trajectory) -> Los
         (jnp.sum(vel * vel, -1) + eps2) * (jnp.sum(mean_v * mean_v, -1) + eps2)
     )
     alignment = 1.0 - jnp.mean(cos)
+    closest = jnp.minimum(jnp.min(traj.min_obstacle), jnp.min(traj.min_interagent))
+    collision = jax.lax.stop_gradient((closest < ob.collision_radius).astype(pos.dtype))
     total = (
         ob.w_progress * progress + ob.w_obstacle * obstacle + ob.w_interagent * interagent
-        + ob.w_spacing * spacing + ob.w_alignment * alignment
+        + ob.w_spacing * spacing + ob.w_alignment * alignment + ob.w_collision * collision
     )  # fmt: skip
-    return LossTerms(total, progress, obstacle, interagent, spacing, alignment)
+    return LossTerms(total, progress, obstacle, interagent, spacing, alignment, collision)
 
 
 def scenario_losses(
@@ -260,17 +277,22 @@ class TuneSettings:
     temperature  smooth-surrogate temperature of the gradient method (ES use the exact form)
     lr, clip     Adam learning rate (in z: relative change per step) and global-norm clip
     popsize      ES population; sigma: initial ES step size in z
+    estimator    the grad method's gradient estimator (`Estimator`; smoothed: measured best
+                 by bench/grad.py, docs/tuning.md)
+    n_val        validation scenarios (0: none), seed ``val_seed`` (default seed + 1000),
+                 evaluated on the exact objective (temperature 0) every ``val_every`` steps
+                 and after the last; the tuned gains are the best validated ones
     config       Config overrides (e.g. grid_cell) applied before the tuning-specific fields
     """
 
     method: str = "grad"
     scenario: str = "pillars"
-    n_scenarios: int = 64
+    n_scenarios: int = 512
     batch: int = 8
     steps: int = 30
     seed: int = 0
     t_max: float = 20.0
-    temperature: float = 0.25
+    temperature: float = 0.05
     lr: float = 0.05
     clip: float = 1.0
     popsize: int = 12
@@ -278,7 +300,15 @@ class TuneSettings:
     tuned: tuple[str, ...] = DEFAULT_TUNED
     n_agents: int | None = None
     objective: Objective = Objective()
+    estimator: Estimator = dataclasses.field(default_factory=lambda: Estimator())
+    n_val: int = 64
+    val_seed: int | None = None
+    val_every: int = 5
     config: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def validation_seed(self) -> int:
+        return self.seed + 1000 if self.val_seed is None else self.val_seed
 
 
 def validate_settings(s: TuneSettings) -> TuneSettings:
@@ -312,6 +342,14 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
         raise ValueError(f"--popsize {s.popsize} must be even for openes (antithetic sampling)")
     if s.n_agents is not None and s.n_agents < 2:
         raise ValueError(f"--agents {s.n_agents} must be an integer in [2, inf)")
+    for name, flag, low in (("n_val", "--validation", 0), ("val_every", "--validate-every", 1)):
+        value = getattr(s, name)
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
+            raise ValueError(f"{flag} {value!r} must be an integer in [{low}, inf)")
+    if s.n_val and s.validation_seed == s.seed:
+        raise ValueError(f"--validation-seed {s.validation_seed} must differ from --seed")
+    if not isinstance(s.estimator, Estimator):
+        raise ValueError(f"TuneSettings.estimator must be an Estimator, not {s.estimator!r}")
     check_tuned(s.tuned)
     tuning_config(s)  # Config checks
     return s
@@ -391,14 +429,46 @@ def build_scenarios(
     return ScenarioSet(worlds, keys, precompute_maps(params, cfg, worlds, keys))
 
 
+class LazyScenarios:
+    """A large training set whose known maps are computed the first time a minibatch draws a
+    scenario (0.6-1.2 s each: a 512-scenario set would spend minutes on maps never used).
+    ``take(idx)`` returns a `ScenarioSet`, as `ScenarioSet.take` does."""
+
+    def __init__(self, params, cfg, scenario: str, n: int, seed: int, n_agents=None, chunk=8):
+        self.params, self.cfg, self.chunk = params, cfg, chunk
+        self.worlds, self.keys = scenario_worlds(scenario, n, seed, n_agents)
+        self.maps: dict[int, object] = {}
+
+    @property
+    def size(self) -> int:
+        return self.keys.shape[0]
+
+    def take(self, idx) -> ScenarioSet:
+        idx = [int(i) for i in np.asarray(idx)]
+        missing = sorted(set(idx) - set(self.maps))
+        if missing:
+            sub = jnp.asarray(missing)
+            worlds = jax.tree_util.tree_map(lambda x: x[sub], self.worlds)
+            maps = precompute_maps(self.params, self.cfg, worlds, self.keys[sub], self.chunk)
+            for j, i in enumerate(missing):
+                self.maps[i] = jax.tree_util.tree_map(lambda x, j=j: x[j], maps)
+        sel = jnp.asarray(idx)
+        return ScenarioSet(
+            jax.tree_util.tree_map(lambda x: x[sel], self.worlds), self.keys[sel],
+            jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[self.maps[i] for i in idx]),
+        )  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------
 # Tuning
 
 
 @dataclasses.dataclass
 class TuneResult:
-    """Outcome of a tuning run. log: one dict per step (step, loss, the terms, each gain, the
-    wall time so far and the simulations so far)."""
+    """Outcome of a tuning run. log: one dict per step (step, minibatch loss, the terms, each
+    gain, the validation figures when evaluated (NaN otherwise) and the best so far, the wall
+    time so far and the simulations so far). params: the best validated gains (the last
+    iterate / ES mean when there is no validation set); best_step: the step they come from."""
 
     method: str
     params: Params
@@ -408,6 +478,8 @@ class TuneResult:
     setup_time_s: float
     simulations: int
     settings: TuneSettings
+    best_step: int | None = None
+    validation: dict | None = None
 
 
 def _log_row(step, terms, params, t0, sims, extra=None) -> dict:
@@ -419,12 +491,49 @@ def _log_row(step, terms, params, t0, sims, extra=None) -> dict:
     return row
 
 
+class Validator:
+    """The exact objective (temperature 0, while-loop rollouts, the tuning horizon) of gains on
+    a fixed validation set, and the best gains seen so far (lowest validated total)."""
+
+    def __init__(self, settings: TuneSettings, val: ScenarioSet, cfg_exact: Config):
+        self.val = val
+        self.best_total, self.best_params, self.best_step = math.inf, None, None
+        self.best_terms, self.history = None, []
+        obj = settings.objective
+        self._fn = jax.jit(
+            lambda p, b: batch_objective(p, cfg_exact, obj, b.worlds, b.keys, b.maps, "while")
+        )
+
+    def __call__(self, step: int, params: Params) -> dict:
+        terms = jax.tree_util.tree_map(float, self._fn(params, self.val))
+        self.history.append({"step": step, **dataclasses.asdict(terms)})
+        if terms.total < self.best_total:
+            self.best_total, self.best_params, self.best_step = terms.total, params, step
+            self.best_terms = dataclasses.asdict(terms)
+        return {"val_loss": terms.total, "val_collision": terms.collision,
+                "val_progress": terms.progress, "best_val": self.best_total}  # fmt: skip
+
+
+_NO_VAL = {"val_loss": math.nan, "val_collision": math.nan, "val_progress": math.nan}
+
+
+def _validate(validator, step, last, every, params) -> dict:
+    if validator is None:
+        return {}
+    if step % every == 0 or last:
+        return validator(step, params)
+    return _NO_VAL | {"best_val": validator.best_total}
+
+
 def tune(
-    settings: TuneSettings, initial: Params | None = None, train: ScenarioSet | None = None,
+    settings: TuneSettings, initial: Params | None = None, train=None,
     progress: bool = True, log_path: str | Path | None = None, cfg: Config | None = None,
+    val: ScenarioSet | None = None,
 ) -> TuneResult:  # fmt: skip
     """Run one tuning (``settings.method``) from ``initial`` (paper defaults) over ``train``
-    (built from the settings when None). Writes the log CSV after every step when log_path.
+    (a `ScenarioSet` or `LazyScenarios`; built from the settings when None, with its maps
+    computed as minibatches draw them). Validation on ``val`` (built from the settings when
+    train is None and settings.n_val > 0). Writes the log CSV after every step when log_path.
     cfg: the rollouts' Config (default `tuning_config(settings)`; given with ``train`` for
     hand-built scenario sets)."""
     validate_settings(settings)
@@ -433,18 +542,31 @@ def tune(
     check_params(initial, cfg)
     t0 = time.perf_counter()
     if train is None:
-        train = build_scenarios(
+        train = LazyScenarios(
             initial, cfg, settings.scenario, settings.n_scenarios, settings.seed,
             settings.n_agents,
         )  # fmt: skip
-        jax.block_until_ready(train.maps)
+        if settings.n_val:
+            val = build_scenarios(
+                initial, cfg, settings.scenario, settings.n_val, settings.validation_seed,
+                settings.n_agents,
+            )  # fmt: skip
+            jax.block_until_ready(val.maps)
     setup = time.perf_counter() - t0
+    cfg_exact = dataclasses.replace(cfg, smooth_temperature=0.0)
+    validator = None if val is None else Validator(settings, val, cfg_exact)
     runner = _tune_grad if settings.method == "grad" else _tune_es
-    params, log, sims = runner(settings, cfg, initial, train, progress, log_path, t0)
+    params, log, sims = runner(settings, cfg, initial, train, progress, log_path, t0, validator)
+    best_step, validation = None, None
+    if validator is not None:
+        params, best_step = validator.best_params, validator.best_step
+        validation = {"seed": settings.validation_seed, "runs": val.size,
+                      "best_step": best_step, "objective": validator.best_terms,
+                      "curve": validator.history}  # fmt: skip
     return TuneResult(
         method=settings.method, params=params, initial=initial, log=log,
         wall_time_s=time.perf_counter() - t0, setup_time_s=setup, simulations=sims,
-        settings=settings,
+        settings=settings, best_step=best_step, validation=validation,
     )  # fmt: skip
 
 
@@ -468,28 +590,220 @@ def objective_and_grad(z, base: Params, batch: ScenarioSet, cfg, objective, spac
     return jax.value_and_grad(loss_fn, has_aux=True)(z)
 
 
-def _tune_grad(settings, cfg, initial, train, progress, log_path, t0):
+# ----------------------------------------------------------------------------------------------
+# Gradient estimators of the batch-mean objective (bench/grad.py measures them against central
+# differences; the tuner's grad method uses ``TuneSettings.estimator``)
+
+ESTIMATORS = ("smoothed", "pathwise", "clipped", "trimmed", "truncated", "mixed")
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimator:
+    """How the gradient method estimates d L / d z (z: `GainSpace` coordinates).
+
+    smoothed   zeroth order: the gradient of L smoothed over a ball of radius σ√n in z
+               (per-coordinate spread ≈ σ), unbiased: Σ_j u_j (L(z + σu_j) − L(z − σu_j)) /
+               (2σ · directions), u_j = √n × the rows of ``directions`` random orthogonal
+               matrices (antithetic pairs; every perturbation on the same scenarios and
+               noise keys: common random numbers). Exact for a linear L. Cost: 2n·directions
+               + 1 forward batches (the +1 is L(z) itself, for the log).
+    pathwise   autodiff through the rollout (``rollout_scan``, checkpointed): ~1.3 forwards
+    clipped    pathwise, each scenario's gradient clipped to the batch's median norm
+    trimmed    pathwise, per coordinate the mean of the scenarios' gradients without the
+               ``trim`` fraction at each end
+    truncated  pathwise through the last ``truncate_s`` seconds only (earlier periods see
+               the gains as constants)
+    mixed      pathwise where it has the sign of the smoothed estimate and is within a
+               factor 2 of it, else the smoothed estimate (costs both)
+    """
+
+    name: str = "smoothed"
+    sigma: float = 0.1
+    directions: int = 1
+    trim: float = 0.125
+    truncate_s: float = 5.0
+
+    def __post_init__(self):
+        if self.name not in ESTIMATORS:
+            raise ValueError(f"--estimator {self.name!r}; allowed: {list(ESTIMATORS)}")
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"--smooth-sigma {self.sigma!r} must be a finite number in (0, inf)")
+        if not (isinstance(self.directions, int) and self.directions >= 1):
+            raise ValueError(f"--directions {self.directions!r} must be an integer in [1, inf)")
+        if not 0 <= self.trim < 0.5:
+            raise ValueError(f"Estimator.trim {self.trim!r} must be in [0, 0.5)")
+        if not (math.isfinite(self.truncate_s) and self.truncate_s > 0):
+            raise ValueError(f"Estimator.truncate_s {self.truncate_s!r} must be in (0, inf)")
+
+    @property
+    def pathwise(self) -> bool:
+        return self.name != "smoothed"
+
+    @property
+    def zeroth_order(self) -> bool:
+        return self.name in ("smoothed", "mixed")
+
+
+def smoothing_directions(key, n: int, directions: int) -> jax.Array:
+    """f32[directions·n, n]: rows of `directions` random orthogonal matrices, scaled by √n
+    (so E[u uᵀ] = I, and Σ over one matrix of u uᵀ g / n = g exactly)."""
+    mats = []
+    for k in jax.random.split(key, directions):
+        q, r = jnp.linalg.qr(jax.random.normal(k, (n, n)))
+        mats.append(q * jnp.sign(jnp.diag(r))[None, :])  # Haar: fix the QR sign convention
+    return jnp.concatenate([m.T for m in mats]) * math.sqrt(n)
+
+
+def smoothed_from_losses(u, up, down, sigma: float) -> jax.Array:
+    """The smoothed estimate from the losses L(z ± σu_j) (f32[J] each) of directions u."""
+    return jnp.mean(u * ((up - down) / (2.0 * sigma))[:, None], axis=0)
+
+
+def truncated_rollout_scan(params, cfg, world, key, perception_state, truncate_s: float):
+    """`sim.rollout_scan` whose gradient flows through the last ``truncate_s`` seconds only:
+    the periods before see stop_gradient(params), so the state entering the last periods is a
+    constant of the gains (truncated backpropagation). Forward values equal rollout_scan's."""
+    from goflock_jax import sim
+
+    n_periods = sim._n_periods(cfg)
+    first = n_periods - max(1, round(truncate_s * cfg.perception_hz))
+    frozen = jax.lax.stop_gradient(params)
+    carry0 = sim._initial_carry(params, cfg, world, key, perception_state)
+    pstate = carry0.perception
+
+    @jax.checkpoint
+    def body(carry, k):
+        live = k >= first
+        p = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), params, frozen)
+        carry = replace(carry, perception=pstate)
+        carry, record = sim._period(p, cfg, world, key, k, carry)
+        return replace(carry, perception=None), record
+
+    carry0 = replace(carry0, perception=None)
+    final, records = jax.lax.scan(body, carry0, jnp.arange(n_periods))
+    return sim._trajectory(records, final.converged)
+
+
+@partial(jax.jit, static_argnames=("cfg", "objective", "space", "truncate_s"))
+def per_scenario_grads(z, base: Params, batch: ScenarioSet, cfg, objective, space,
+                       truncate_s: float | None = None):  # fmt: skip
+    """(LossTerms f32[B], d total_b / d z f32[B,n]): each scenario's pathwise gradient (their
+    mean is the pathwise gradient of the batch mean); truncated when truncate_s is given."""
+
+    def one(w, k, mp):
+        def loss(z):
+            params = space.to_params(z, base)
+            if truncate_s is None:
+                traj = rollout_scan(params, cfg, w, k, mp)
+            else:
+                traj = truncated_rollout_scan(params, cfg, w, k, mp, truncate_s)
+            terms = trajectory_loss(objective, w, traj)
+            return terms.total, terms
+
+        (_, terms), g = jax.value_and_grad(loss, has_aux=True)(z)
+        return terms, g
+
+    return jax.vmap(one)(batch.worlds, batch.keys, batch.maps)
+
+
+def combine_pathwise(grads: jax.Array, name: str, trim: float = 0.125) -> jax.Array:
+    """Batch gradient f32[n] from per-scenario gradients f32[B,n]: plain mean (pathwise,
+    truncated), mean after clipping each to the median norm (clipped), trimmed mean."""
+    if name in ("pathwise", "truncated", "mixed"):
+        return jnp.mean(grads, axis=0)
+    if name == "clipped":
+        norms = jnp.linalg.norm(grads, axis=1)
+        cap = jnp.median(norms)
+        scale = jnp.minimum(1.0, cap / jnp.maximum(norms, 1e-30))
+        return jnp.mean(grads * scale[:, None], axis=0)
+    if name == "trimmed":
+        b = grads.shape[0]
+        cut = int(math.floor(trim * b))
+        srt = jnp.sort(grads, axis=0)
+        return jnp.mean(srt[cut : b - cut], axis=0)
+    raise ValueError(f"combine_pathwise: {name!r} is not a pathwise estimator")
+
+
+def mix(pathwise: jax.Array, smoothed: jax.Array) -> jax.Array:
+    """Per coordinate: pathwise where it agrees in sign with the smoothed estimate and is
+    within a factor 2 of it, else the smoothed one."""
+    ratio = pathwise / jnp.where(smoothed == 0, 1e-30, smoothed)
+    return jnp.where((ratio > 0.5) & (ratio < 2.0), pathwise, smoothed)
+
+
+def estimate_gradient(
+    est: Estimator, z, base: Params, batch: ScenarioSet, cfg: Config, objective: Objective,
+    space: GainSpace, key,
+) -> tuple[LossTerms, jax.Array, int]:  # fmt: skip
+    """(LossTerms at z (batch means), gradient estimate f32[n], forward batches used)."""
+    z = jnp.asarray(z, jnp.float32)
+    mean = partial(jax.tree_util.tree_map, lambda x: jnp.mean(x, axis=0))
+    out_terms, path, smooth, used = None, None, None, 0
+    if est.pathwise:
+        trunc = est.truncate_s if est.name == "truncated" else None
+        terms, grads = per_scenario_grads(z, base, batch, cfg, objective, space, trunc)
+        out_terms, path = mean(terms), combine_pathwise(grads, est.name, est.trim)
+        used += 1
+    if est.zeroth_order:
+        u = smoothing_directions(key, z.shape[0], est.directions)
+        zs = jnp.concatenate([z[None], z + est.sigma * u, z - est.sigma * u])
+        terms = population_objective(zs, base, batch, cfg, objective, space)
+        j = u.shape[0]
+        smooth = smoothed_from_losses(u, terms.total[1 : 1 + j], terms.total[1 + j :], est.sigma)
+        out_terms = out_terms or jax.tree_util.tree_map(lambda x: x[0], terms)
+        used += zs.shape[0]
+    if est.name == "smoothed":
+        return out_terms, smooth, used
+    if est.name == "mixed":
+        return out_terms, mix(path, smooth), used
+    return out_terms, path, used
+
+
+def _tune_grad(settings, cfg, initial, train, progress, log_path, t0, validator=None):
     space = GainSpace(settings.tuned)
+    est = settings.estimator
     opt = optax.chain(optax.clip_by_global_norm(settings.clip), optax.adam(settings.lr))
     update = jax.jit(opt.update)
     z = space.from_params(initial)
     opt_state = opt.init(z)
     log, sims = [], 0
     batches = _minibatches(settings, train.size)
-    bar = tqdm(range(settings.steps), desc="grad", unit="step", disable=not progress)
+    key = jax.random.PRNGKey(settings.seed)
+    bar = tqdm(range(settings.steps), desc=f"grad ({est.name})", unit="step",
+               disable=not progress)  # fmt: skip
     for k in bar:
         batch = train.take(next(batches))
         params = space.to_params(z, initial)
-        (_, terms), grad = objective_and_grad(z, initial, batch, cfg, settings.objective, space)
+        extra = _validate(validator, k, False, settings.val_every, params)
+        terms, grad, used = estimate_gradient(
+            est, z, initial, batch, cfg, settings.objective, space, jax.random.fold_in(key, k)
+        )
         updates, opt_state = update(grad, opt_state, z)
         z = optax.apply_updates(z, updates)
-        sims += settings.batch
-        extra = {"grad_norm": float(optax.tree.norm(grad))}
+        sims += used * settings.batch
+        extra |= {"grad_norm": float(optax.tree.norm(grad))}
         log.append(_log_row(k, terms, params, t0, sims, extra))
-        bar.set_postfix(loss=f"{float(terms.total):.4f}")
+        bar.set_postfix(_postfix(terms, extra))
         if log_path:
             write_log(log, log_path)
-    return space.to_params(z, initial), log, sims
+    final = space.to_params(z, initial)
+    if validator is not None:  # the iterate after the last step
+        validator(settings.steps, final)
+    return final, log, sims
+
+
+def _postfix(terms, extra) -> dict:
+    """Progress bar: minibatch loss now, this generation's best member (ES), the latest
+    validation figure and the best validated so far."""
+    out = {"loss": f"{float(terms.total):.4f}"}
+    if "pop_best" in extra:
+        out["gen_best"] = f"{extra['pop_best']:.4f}"
+    if "best_val" in extra:
+        last = extra["val_loss"]
+        if not math.isnan(last):
+            out["val"] = f"{last:.4f}"
+        out["best_val"] = f"{extra['best_val']:.4f}"
+    return out
 
 
 def make_strategy(method: str, popsize: int, n_dims: int, sigma: float, lr: float = 0.05):
@@ -523,7 +837,7 @@ def population_objective(zs, base: Params, batch: ScenarioSet, cfg, objective, s
     return jax.vmap(member)(zs)
 
 
-def _tune_es(settings, cfg, initial, train, progress, log_path, t0):
+def _tune_es(settings, cfg, initial, train, progress, log_path, t0, validator=None):
     space = GainSpace(settings.tuned)
     es, es_params = make_strategy(
         settings.method, settings.popsize, len(space.tuned), settings.sigma, settings.lr
@@ -538,6 +852,7 @@ def _tune_es(settings, cfg, initial, train, progress, log_path, t0):
         key, k_ask, k_tell = jax.random.split(key, 3)
         pop, state = es.ask(k_ask, state, es_params)
         mean = state.mean
+        extra = _validate(validator, g, False, settings.val_every, space.to_params(mean, initial))
         batch = train.take(next(batches))
         zs = jnp.concatenate([mean[None], pop])
         terms = population_objective(zs, initial, batch, cfg, settings.objective, space)
@@ -545,12 +860,15 @@ def _tune_es(settings, cfg, initial, train, progress, log_path, t0):
         state, _ = es.tell(k_tell, pop, fitness, state, es_params)
         sims += (settings.popsize + 1) * settings.batch
         mean_terms = jax.tree_util.tree_map(lambda x: x[0], terms)
-        extra = {"pop_mean": float(jnp.mean(fitness)), "pop_best": float(jnp.min(fitness))}
+        extra |= {"pop_mean": float(jnp.mean(fitness)), "pop_best": float(jnp.min(fitness))}
         log.append(_log_row(g, mean_terms, space.to_params(mean, initial), t0, sims, extra))
-        bar.set_postfix(loss=f"{float(mean_terms.total):.4f}", best=f"{extra['pop_best']:.4f}")
+        bar.set_postfix(_postfix(mean_terms, extra))
         if log_path:
             write_log(log, log_path)
-    return space.to_params(state.mean, initial), log, sims
+    final = space.to_params(state.mean, initial)
+    if validator is not None:
+        validator(settings.steps, final)
+    return final, log, sims
 
 
 # ----------------------------------------------------------------------------------------------
@@ -634,6 +952,9 @@ def result_dict(result: TuneResult, extra: dict | None = None) -> dict:
         "simulated_flight_s": simulated_s,
         "settings": settings_dict(s),
         "training_scenarios": {"scenario": s.scenario, "seed": s.seed, "runs": s.n_scenarios},
+        "gradient_estimator": s.estimator.name if s.method == "grad" else None,
+        "best_step": result.best_step,
+        "validation": result.validation,
     } | (extra or {})
 
 

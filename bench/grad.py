@@ -1,0 +1,199 @@
+"""Gradient estimators of the tuning objective against central finite differences.
+
+On ``--scenarios`` pillars scenarios at the tuning horizon (known map, 9 drones, the tuner's
+objective and temperature), per tuned gain and per estimator of `goflock_jax.tune`: the
+estimate, central differences of the same batch-mean loss at two steps (in z = log gain),
+sign agreement and relative error, the cost against one forward pass of the batch, and the
+XLA temporary memory of the compiled call.
+
+    PYTHONPATH=$PWD python bench/grad.py --json docs/results/grad-agreement.json
+
+Estimators (tune.Estimator): pathwise, clipped, trimmed (one vmapped per-scenario gradient
+call), truncated (last --truncate s), smoothed-orth-R (R random orthogonal direction sets,
+antithetic, common random numbers; R = 1 and 2 and --directions from one call: the R = 1
+figures are the first set, "R=1 worst of K" the worst of the K single sets), smoothed-gauss
+(--pairs i.i.d. Gaussian antithetic pairs), mixed (pathwise vs smoothed-orth-1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from goflock_jax import tune, use_all_cores
+from goflock_jax.params import make_params
+
+
+def timed(fn, *args):
+    """(compiled call's output, seconds of one run after compiling, XLA temp bytes)."""
+    compiled = jax.jit(fn).lower(*args).compile()
+    stats = compiled.memory_analysis()
+    jax.block_until_ready(compiled(*args))  # warm
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    return out, time.perf_counter() - t0, int(stats.temp_size_in_bytes) if stats else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=3000, help="scenario seed (not a tuning seed)")
+    ap.add_argument("--horizon", type=float, default=tune.TuneSettings.t_max)
+    ap.add_argument("--temperature", type=float, default=tune.TuneSettings.temperature)
+    ap.add_argument("--tune", default="phi_n,phi_g,phi_o,sigma_s,beta")
+    ap.add_argument("--steps", default="0.1,0.3", help="finite-difference steps h in z")
+    ap.add_argument("--sigma", type=float, default=tune.Estimator.sigma)
+    ap.add_argument("--directions", type=int, default=4, help="orthogonal sets (max)")
+    ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
+    ap.add_argument("--truncate", type=float, default=tune.Estimator.truncate_s)
+    ap.add_argument("--tolerance", type=float, default=0.25)
+    ap.add_argument("--json", required=True, metavar="FILE")
+    args = ap.parse_args(argv)
+    use_all_cores()
+
+    tuned = tuple(n.strip() for n in args.tune.split(","))
+    settings = tune.TuneSettings(
+        scenario="pillars", n_scenarios=args.scenarios, batch=args.scenarios,
+        t_max=args.horizon, temperature=args.temperature, tuned=tuned,
+    )  # fmt: skip
+    tune.validate_settings(settings)
+    cfg = tune.tuning_config(settings)
+    obj, space, base = settings.objective, tune.GainSpace(tuned), make_params()
+    t0 = time.perf_counter()
+    batch = tune.build_scenarios(base, cfg, "pillars", args.scenarios, args.seed)
+    jax.block_until_ready(batch.maps)
+    setup_s = time.perf_counter() - t0
+    z0 = space.from_params(base)
+    n = len(tuned)
+    steps = [float(h) for h in args.steps.split(",")]
+
+    def population(zs):
+        return tune.population_objective(zs, base, batch, cfg, obj, space)
+
+    # forward: one batch at z0 (the cost unit), while form as the tuner's zeroth-order calls
+    fwd, t_fwd, m_fwd = timed(population, z0[None])
+    loss0 = float(fwd.total[0])
+    # central differences of the same batch-mean loss, every gain and step in one call
+    eye = np.eye(n, dtype=np.float32)
+    fd_z = np.concatenate([np.concatenate([z0 + h * eye, z0 - h * eye]) for h in steps])
+    fd_terms, t_fd, m_fd = timed(population, jnp.asarray(fd_z))
+    tot = np.asarray(fd_terms.total).reshape(len(steps), 2, n)
+    fd = {h: (tot[k, 0] - tot[k, 1]) / (2 * h) for k, h in enumerate(steps)}
+
+    est, cost, mem = {}, {}, {}
+    # pathwise family from one per-scenario gradient call
+    (terms_s, grads), t_path, m_path = timed(
+        lambda z: tune.per_scenario_grads(z, base, batch, cfg, obj, space), z0
+    )
+    grads = np.asarray(grads)
+    for name in ("pathwise", "clipped", "trimmed"):
+        est[name] = np.asarray(tune.combine_pathwise(jnp.asarray(grads), name))
+        cost[name], mem[name] = t_path / t_fwd, m_path
+    scan_loss = float(np.mean(terms_s.total))
+    (_, g_tr), t_tr, m_tr = timed(
+        lambda z: tune.per_scenario_grads(z, base, batch, cfg, obj, space, args.truncate), z0
+    )
+    est["truncated"] = np.asarray(jnp.mean(g_tr, axis=0))
+    cost["truncated"], mem["truncated"] = t_tr / t_fwd, m_tr
+
+    # smoothed, orthogonal sets: one call with every set, the estimates of the first R sets
+    sig, big_r = args.sigma, args.directions
+    u = tune.smoothing_directions(jax.random.PRNGKey(1), n, big_r)
+    zs = jnp.concatenate([z0[None], z0 + sig * u, z0 - sig * u])
+    sm_terms, t_sm, m_sm = timed(population, zs)
+    j = u.shape[0]
+    up, down = np.asarray(sm_terms.total[1 : 1 + j]), np.asarray(sm_terms.total[1 + j :])
+    per_set = [
+        np.asarray(tune.smoothed_from_losses(u[r * n : (r + 1) * n], up[r * n : (r + 1) * n],
+                                             down[r * n : (r + 1) * n], sig))
+        for r in range(big_r)
+    ]  # fmt: skip
+    t_member = t_sm / zs.shape[0]
+    for r in sorted({1, 2, big_r}):
+        if r <= big_r:
+            est[f"smoothed-orth-{r}"] = np.mean(per_set[:r], axis=0)
+            cost[f"smoothed-orth-{r}"] = (2 * n * r + 1) * t_member / t_fwd
+            mem[f"smoothed-orth-{r}"] = m_sm
+    # smoothed, i.i.d. Gaussian antithetic pairs
+    eps = jax.random.normal(jax.random.PRNGKey(2), (args.pairs, n))
+    zg = jnp.concatenate([z0[None], z0 + sig * eps, z0 - sig * eps])
+    g_terms, t_g, m_g = timed(population, zg)
+    gp, gm = g_terms.total[1 : 1 + args.pairs], g_terms.total[1 + args.pairs :]
+    est["smoothed-gauss"] = np.asarray(tune.smoothed_from_losses(eps, gp, gm, sig))
+    cost["smoothed-gauss"], mem["smoothed-gauss"] = t_g / t_fwd, m_g
+    est["mixed"] = np.asarray(tune.mix(jnp.asarray(est["pathwise"]), jnp.asarray(per_set[0])))
+    cost["mixed"] = cost["pathwise"] + cost["smoothed-orth-1"]
+    mem["mixed"] = max(m_path or 0, m_sm or 0)
+
+    ref_h = min(steps, key=lambda h: abs(h - sig))
+    rows = {}
+    for name, g in est.items():
+        per_gain = {}
+        for i, gain in enumerate(tuned):
+            entry = {"estimate": float(g[i])}
+            for h in steps:
+                entry[f"fd_h{h}"] = float(fd[h][i])
+                entry[f"sign_ok_h{h}"] = bool(np.sign(g[i]) == np.sign(fd[h][i]))
+                entry[f"rel_err_h{h}"] = float(abs(g[i] - fd[h][i]) / max(abs(fd[h][i]), 1e-12))
+            per_gain[gain] = entry
+        ok = all(
+            e[f"sign_ok_h{ref_h}"] and e[f"rel_err_h{ref_h}"] <= args.tolerance
+            for e in per_gain.values()
+        )
+        rows[name] = {"per_gain": per_gain, "cost_vs_forward": cost[name],
+                      "xla_temp_bytes": mem[name], "passes": ok}  # fmt: skip
+    # the single R = 1 sets: how often one set (what one tuner step uses) passes
+    single = []
+    for g in per_set:
+        rel = np.abs(g - fd[ref_h]) / np.maximum(np.abs(fd[ref_h]), 1e-12)
+        single.append(bool(np.all((np.sign(g) == np.sign(fd[ref_h])) & (rel <= args.tolerance))))
+    per_scenario = {
+        gain: {"min": float(grads[:, i].min()), "max": float(grads[:, i].max())}
+        for i, gain in enumerate(tuned)
+    }
+    out = {
+        "setting": {
+            "scenario": "pillars", "scenarios": args.scenarios, "seed": args.seed,
+            "agents": 9, "horizon_s": args.horizon, "temperature": args.temperature,
+            "tuned": list(tuned), "fd_steps": steps, "reference_step": ref_h, "sigma": sig,
+            "tolerance": args.tolerance, "truncate_s": args.truncate, "pairs": args.pairs,
+            "objective": dataclasses.asdict(obj), "perception": cfg.perception,
+        },
+        "loss": {"while_form": loss0, "scan_form": scan_loss},
+        "forward_s": t_fwd, "forward_xla_temp_bytes": m_fwd,
+        "fd_s": t_fd, "fd_xla_temp_bytes": m_fd, "setup_s": setup_s,
+        "variants": rows,
+        "smoothed_orth_single_sets": {
+            "estimates": [dict(zip(tuned, map(float, g), strict=True)) for g in per_set],
+            "passing": single,
+        },
+        "pathwise_per_scenario_range": per_scenario,
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "load": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+            "jax": jax.__version__,
+        },
+    }  # fmt: skip
+    with open(args.json, "w") as f:
+        json.dump(out, f, indent=2)
+        f.write("\n")
+    print(f"loss {loss0:.5f}; FD h={ref_h}: " + ", ".join(
+        f"{g} {fd[ref_h][i]:+.3f}" for i, g in enumerate(tuned)))  # fmt: skip
+    for name, row in rows.items():
+        vals = ", ".join(f"{row['per_gain'][g]['estimate']:+.3f}" for g in tuned)
+        print(f"{name:18s} {vals}  cost {row['cost_vs_forward']:.2f}x  "
+              f"{'PASS' if row['passes'] else 'fail'}")  # fmt: skip
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
