@@ -179,6 +179,32 @@ def _add_tune_parser(sub) -> None:
     t.add_argument("--params", metavar="FILE.json", help="initial gains (default: paper)")
     t.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="Params (fixed gains) or Config fields")  # fmt: skip
+    e = d.estimator
+    t.add_argument(
+        "--estimator",
+        default=e.name,
+        help=f"grad: gradient estimator, one of {list(tune_lib.ESTIMATORS)}",
+    )
+    t.add_argument(
+        "--smooth-sigma",
+        type=float,
+        default=e.sigma,
+        help="grad, smoothed: smoothing radius per coordinate (log gain)",
+    )
+    t.add_argument(
+        "--directions",
+        type=int,
+        default=e.directions,
+        help="grad, smoothed: orthogonal direction sets per step",
+    )
+    t.add_argument(
+        "--validation",
+        type=int,
+        default=d.n_val,
+        help="validation scenarios (0: none; the tuned gains are the best validated)",
+    )
+    t.add_argument("--validation-seed", type=int, default=None, help="default: seed + 1000")
+    t.add_argument("--validate-every", type=int, default=d.val_every, help="steps")
     t.add_argument("--holdout", type=int, default=16, help="held-out scenarios (0: none)")
     t.add_argument("--holdout-seed", type=int, default=None, help="default: seed + 1")
     t.add_argument("--out", default=None, metavar="FILE.json",
@@ -212,6 +238,10 @@ def tune_from_args(args):
         batch=args.batch, steps=steps, seed=args.seed, t_max=args.horizon,
         temperature=args.temperature, lr=args.lr, clip=args.clip, popsize=args.popsize,
         sigma=args.sigma, tuned=tuned, n_agents=args.agents,
+        estimator=tune_lib.Estimator(
+            name=args.estimator, sigma=args.smooth_sigma, directions=args.directions
+        ),
+        n_val=args.validation, val_seed=args.validation_seed, val_every=args.validate_every,
         config=tuple(sorted(cfg_over.items())),
     )  # fmt: skip
     tune_lib.validate_settings(settings)
@@ -231,6 +261,10 @@ def tune_from_args(args):
     holdout_seed = args.seed + 1 if args.holdout_seed is None else args.holdout_seed
     if holdout_seed == args.seed and args.holdout:
         raise ValueError(f"--holdout-seed {holdout_seed} must differ from --seed (held out)")
+    if holdout_seed == settings.validation_seed and args.holdout and settings.n_val:
+        raise ValueError(
+            f"--holdout-seed {holdout_seed} must differ from the validation seed (held out)"
+        )
     return settings, initial, out, holdout_seed
 
 
@@ -250,6 +284,7 @@ def tune_main(args) -> int:
     except (ValueError, MissingExtra) as err:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
+    out.parent.mkdir(parents=True, exist_ok=True)  # the log is written after every step
     result = tune_lib.tune(
         settings, initial, progress=not args.quiet, log_path=tune_lib.log_path_for(out)
     )
@@ -265,7 +300,18 @@ def tune_main(args) -> int:
             print(f"held-out objective, {name:<8} {mean:.4f} [{lo:.4f}, {hi:.4f}]")
     tune_lib.save_result(result, out, extra)
     gains = ", ".join(f"{k}={v:.3g}" for k, v in params_to_dict(result.params).items())
-    print(f"tuned ({settings.method}): {gains}")
+    how = (
+        f"{settings.method}, estimator {settings.estimator.name}"
+        if settings.method == "grad"
+        else settings.method
+    )
+    if result.validation:
+        v = result.validation
+        how += (
+            f"; best validated at step {v['best_step']}: objective "
+            f"{v['objective']['total']:.4f} on {v['runs']} scenarios of seed {v['seed']}"
+        )
+    print(f"tuned ({how}): {gains}")
     print(
         f"{result.wall_time_s:.1f} s, {result.simulations} simulations; wrote {out} and "
         f"{tune_lib.log_path_for(out)}"

@@ -84,15 +84,17 @@ def test_gradient_matches_central_differences_for_every_gain(scenarios):
         assert abs(grad[i] - fd) <= 0.02 * abs(fd), (name, grad[i], fd)
 
 
-def test_adam_decreases_the_smooth_objective(scenarios):
+@pytest.mark.parametrize("estimator", ["pathwise", "smoothed"])
+def test_adam_decreases_the_smooth_objective(scenarios, estimator):
     settings = tune.TuneSettings(
         method="grad", n_scenarios=1, batch=1, steps=4, lr=0.1, temperature=0.25,
-        tuned=tune.TUNABLE, objective=OBJ,
+        tuned=tune.TUNABLE, objective=OBJ, estimator=tune.Estimator(estimator, sigma=0.05),
     )  # fmt: skip
     cfg = dataclasses.replace(CFG)
     result = tune.tune(settings, BASE, train=scenarios, progress=False, cfg=cfg)
     assert [r["step"] for r in result.log] == [0, 1, 2, 3]
-    assert result.simulations == 4
+    per_step = 1 if estimator == "pathwise" else 2 * len(tune.TUNABLE) + 1  # forward batches
+    assert result.simulations == 4 * per_step
     validate_params(result.params)
     final, _, _ = value_and_grad(SPACE.from_params(result.params), scenarios)
     assert final < result.log[0]["loss"] - 1e-3, (final, result.log[0]["loss"])
@@ -118,6 +120,96 @@ def test_evolution_strategies_run_on_the_exact_form(scenarios, method, tmp_path)
     assert set(data["params"]) == set(dataclasses.asdict(BASE))
     log = tune.log_path_for(out).read_text().splitlines()
     assert log[0].startswith("step,loss") and len(log) == 3
+
+
+def test_smoothed_estimator_is_exact_for_quadratics():
+    # antithetic differences cancel the even terms and one orthogonal set spans R^n, so the
+    # estimate of a quadratic's gradient is exact (reference: the analytic gradient A z + b)
+    rng = np.random.default_rng(3)
+    n = 5
+    a = rng.normal(size=(n, n))
+    a = a @ a.T
+    b, z = rng.normal(size=n), rng.normal(size=n)
+
+    def f(x):
+        return 0.5 * x @ a @ x + b @ x
+
+    for directions in (1, 3):
+        u = np.asarray(tune.smoothing_directions(jax.random.PRNGKey(directions), n, directions))
+        assert u.shape == (directions * n, n)
+        np.testing.assert_allclose(u[:n] @ u[:n].T, n * np.eye(n), atol=1e-4)  # orthogonal
+        sigma = 0.3
+        up = np.array([f(z + sigma * v) for v in u])
+        down = np.array([f(z - sigma * v) for v in u])
+        est = np.asarray(tune.smoothed_from_losses(u, up, down, sigma))
+        np.testing.assert_allclose(est, a @ z + b, rtol=1e-4, atol=1e-4)
+
+
+def test_robust_pathwise_combinations_match_numpy():
+    from scipy import stats
+
+    rng = np.random.default_rng(4)
+    grads = rng.standard_cauchy(size=(16, 3)).astype(np.float32)  # heavy tails, as measured
+    trimmed = tune.combine_pathwise(jnp.asarray(grads), "trimmed", trim=0.125)
+    np.testing.assert_allclose(trimmed, stats.trim_mean(grads, 0.125, axis=0), rtol=1e-5)
+    norms = np.linalg.norm(grads, axis=1)
+    capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
+    clipped = tune.combine_pathwise(jnp.asarray(grads), "clipped")
+    np.testing.assert_allclose(clipped, capped.mean(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(
+        tune.combine_pathwise(jnp.asarray(grads), "pathwise"), grads.mean(axis=0), rtol=1e-5
+    )
+    mixed = np.asarray(tune.mix(jnp.asarray([1.0, 1.0, -1.0]), jnp.asarray([0.8, -1.0, -3.0])))
+    np.testing.assert_allclose(mixed, [1.0, -1.0, -3.0])  # agrees; wrong sign; off by 3x
+
+
+def test_collision_penalty_is_charged_once_per_scenario():
+    world = wall_world()
+    t, m = 4, 3
+    pos = np.asarray(world.starts, np.float32)[None].repeat(t, 0)
+    traj = tune.Trajectory(
+        pos=jnp.asarray(pos), vel=jnp.zeros((t, m, 3)), active=jnp.ones(t, bool),
+        min_interagent=jnp.asarray([2.0, 0.2, 0.1, 2.0]), min_obstacle=jnp.full(t, 3.0),
+        w1=jnp.zeros((t, m, 3)), planner_converged=jnp.asarray(True),
+    )  # fmt: skip
+    clear = dataclasses.replace(traj, min_interagent=jnp.full(t, 2.0))
+    hit, safe = tune.trajectory_loss(OBJ, world, traj), tune.trajectory_loss(OBJ, world, clear)
+    assert float(hit.collision) == 1.0 and float(safe.collision) == 0.0
+    assert float(hit.total - safe.total) == pytest.approx(OBJ.w_collision)
+    obstacle = dataclasses.replace(clear, min_obstacle=jnp.asarray([3.0, 0.29, 3.0, 3.0]))
+    assert float(tune.trajectory_loss(OBJ, world, obstacle).collision) == 1.0
+
+
+def test_truncated_rollout_equals_the_full_one_forward_and_when_untruncated(scenarios):
+    z0 = SPACE.from_params(BASE)
+    full_terms, full = tune.per_scenario_grads(z0, BASE, scenarios, CFG, OBJ, SPACE)
+    # CFG has one perception period: truncating to >= 1 s keeps every period's gradient
+    trunc_terms, trunc = tune.per_scenario_grads(z0, BASE, scenarios, CFG, OBJ, SPACE, 1.0)
+    np.testing.assert_array_equal(full_terms.total, trunc_terms.total)
+    np.testing.assert_allclose(trunc, full, rtol=1e-5, atol=1e-7)
+    _, grad, _ = value_and_grad(z0, scenarios)  # checked against central differences above
+    np.testing.assert_allclose(full[0], grad, rtol=1e-4, atol=1e-6)
+
+
+def test_tuning_keeps_the_best_validated_gains(scenarios):
+    settings = tune.TuneSettings(
+        method="cmaes", n_scenarios=1, batch=1, steps=3, popsize=4, sigma=0.5, objective=OBJ,
+        tuned=tune.TUNABLE, val_every=1,
+    )  # fmt: skip
+    cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
+    result = tune.tune(settings, BASE, train=scenarios, val=scenarios, progress=False, cfg=cfg)
+    curve = result.validation["curve"]
+    assert [c["step"] for c in curve] == [0, 1, 2, 3]  # every generation's mean and the final
+    best = min(range(len(curve)), key=lambda k: curve[k]["total"])
+    assert result.best_step == curve[best]["step"]
+    # the returned gains reproduce the best validated figure (reference: a fresh evaluation)
+    terms = tune.batch_objective(
+        result.params, cfg, OBJ, scenarios.worlds, scenarios.keys, scenarios.maps, "while"
+    )
+    assert float(terms.total) == pytest.approx(curve[best]["total"], rel=1e-6)
+    running = [r["best_val"] for r in result.log]
+    assert running == sorted(running, reverse=True)  # best so far never rises
+    assert all(r["pop_best"] <= r["pop_mean"] for r in result.log)
 
 
 def test_population_objective_is_one_batched_call(scenarios):
@@ -155,6 +247,12 @@ BAD = [
     (["--agents", "3"], "n_neighbours = 3 must be in [0, 2]"),
     (["--horizon", "-1"], "--horizon -1.0"),
     (["--holdout-seed", "0"], "must differ from --seed"),
+    (["--estimator", "magic"], "--estimator 'magic'"),
+    (["--smooth-sigma", "0"], "--smooth-sigma 0.0"),
+    (["--directions", "0"], "--directions 0"),
+    (["--validation", "-1"], "--validation -1"),
+    (["--validation-seed", "0"], "--validation-seed 0 must differ from --seed"),
+    (["--holdout-seed", "1000"], "must differ from the validation seed"),
 ]
 
 
