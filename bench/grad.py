@@ -6,7 +6,8 @@ estimate, central differences of the same batch-mean loss at two steps (in z = l
 sign agreement and relative error, the cost against one forward pass of the batch, and the
 XLA temporary memory of the compiled call.
 
-    PYTHONPATH=$PWD python bench/grad.py --json docs/results/grad-agreement.json
+    PYTHONPATH=$PWD python bench/grad.py --horizon 10 --directions 2 --json docs/tuned/grad.json
+    python bench/grad.py --table docs/tuned/grad.json     # the markdown table of docs/tuning.md
 
 Estimators (tune.Estimator): pathwise, clipped, trimmed (one vmapped per-scenario gradient
 call), truncated (last --truncate s), smoothed-orth-R (R random orthogonal direction sets,
@@ -42,6 +43,31 @@ def timed(fn, *args):
     return out, time.perf_counter() - t0, int(stats.temp_size_in_bytes) if stats else None
 
 
+def markdown_table(result: dict) -> str:
+    """The agreement table of a --json result: per variant, each gain's estimate with its
+    relative error against central differences at the reference step, the sign check, cost."""
+    st = result["setting"]
+    h, gains = st["reference_step"], st["tuned"]
+    other = [x for x in st["fd_steps"] if x != h]
+    head = "| variant | " + " | ".join(gains) + " | all within tolerance | cost (forwards) |"
+    lines = [head, "|" + "---|" * (len(gains) + 3)]
+    fd = result["variants"]["pathwise"]["per_gain"]
+    for step in st["fd_steps"]:
+        cells = " | ".join(f"{fd[g][f'fd_h{step}']:+.3f}" for g in gains)
+        lines.append(f"| central differences, h = {step} | {cells} | – | {2 * len(gains)} |")
+    for name, row in result["variants"].items():
+        cells = []
+        for g in gains:
+            e = row["per_gain"][g]
+            mark = "" if e[f"sign_ok_h{h}"] else " ✗sign"
+            cells.append(f"{e['estimate']:+.3f} ({100 * e[f'rel_err_h{h}']:.0f} %{mark})")
+        ok = "yes" if row["passes"] else "no"
+        cost = f"{row['cost_vs_forward']:.1f}"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {ok} | {cost} |")
+    note = f"relative error against h = {h}" + (f" (the other step: {other})" if other else "")
+    return "\n".join(lines) + f"\n\n({note})\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=16)
@@ -55,8 +81,15 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
     ap.add_argument("--truncate", type=float, default=tune.Estimator.truncate_s)
     ap.add_argument("--tolerance", type=float, default=0.25)
-    ap.add_argument("--json", required=True, metavar="FILE")
+    ap.add_argument("--json", metavar="FILE", help="write the measurements here")
+    ap.add_argument("--table", metavar="FILE", help="print the markdown table of a --json file")
     args = ap.parse_args(argv)
+    if args.table:
+        with open(args.table) as f:
+            print(markdown_table(json.load(f)))
+        return 0
+    if not args.json:
+        ap.error("--json FILE (or --table FILE) is required")
     use_all_cores()
 
     tuned = tuple(n.strip() for n in args.tune.split(","))

@@ -910,6 +910,46 @@ def evaluate_objective(
     return out
 
 
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a rate k / n."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def compare_flights(summaries: dict[str, str | Path], baseline: str) -> dict:
+    """Full-flight results of gains sets on the same held-out scenarios (``goflock run
+    --params FILE --seed S`` summary.json files, controller goflock), against ``baseline``:
+    success and collision counts with Wilson intervals, AV with its t interval, and the
+    verdict of each set: AV higher (intervals disjoint), success not lower (the baseline's
+    rate inside or below the set's interval), collisions not more (count)."""
+    out = {}
+    for name, path in summaries.items():
+        row = json.loads(Path(path).read_text())["goflock"]
+        n = row["n_runs"]
+        k_succ, k_coll = round(row["success_rate"] * n), round(row["collision_rate"] * n)
+        out[name] = {
+            "runs": n, "successes": k_succ, "success_ci95": wilson_interval(k_succ, n),
+            "collisions": k_coll, "collision_ci95": wilson_interval(k_coll, n),
+            "AV": row["AV"], "CS": row["CS"], "D": row["D"], "time_to_goal": row["time_to_goal"],
+            "min_obstacle": row["min_obstacle"], "min_interagent": row["min_interagent"],
+        }  # fmt: skip
+    base = out[baseline]
+    for name, row in out.items():
+        if name == baseline:
+            continue
+        row["beats_baseline"] = {
+            "AV_higher": row["AV"]["ci95"][0] > base["AV"]["ci95"][1],
+            "success_not_lower": row["success_ci95"][1] >= base["successes"] / base["runs"],
+            "collisions_not_higher": row["collisions"] <= base["collisions"],
+        }
+        row["beats_baseline"]["all"] = all(row["beats_baseline"].values())
+    return out
+
+
 def write_log(log: list[dict], path: str | Path) -> None:
     if not log:
         return
@@ -1006,29 +1046,62 @@ def read_log(path: str | Path) -> list[dict]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def plot_logs(logs: dict[str, list[dict]], path: str | Path, gains=DEFAULT_TUNED) -> None:
-    """Loss curves (objective vs simulations used) and gain trajectories of named runs."""
+def plot_logs(
+    logs: dict[str, list[dict]], path: str | Path, gains=DEFAULT_TUNED,
+    validations: dict[str, dict] | None = None,
+) -> None:  # fmt: skip
+    """Training curves (minibatch objective vs simulations used), the validation objective
+    of each run (``validations[name]``: a gains file's "validation" entry, its curve of
+    exact-form objectives on the fixed validation set) and the gain trajectories."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    validations = validations or {}
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for k, (name, log) in enumerate(logs.items()):
         sims = [r["simulations"] for r in log]
         axes[0].plot(sims, [r["loss"] for r in log], marker=".", lw=1, label=name)
+        val = validations.get(name)
+        if val:
+            before = [0] + sims  # simulations spent before step k's validation
+            xs = [before[min(c["step"], len(log))] for c in val["curve"]]
+            ys = [c["total"] for c in val["curve"]]
+            axes[1].plot(xs, ys, marker="o", lw=1.2, color=f"C{k}", label=name)
+            best = [c["step"] for c in val["curve"]].index(val["best_step"])
+            axes[1].plot(xs[best], ys[best], "*", ms=14, color=f"C{k}")
         style = ("-", "--", ":")[k % 3]
         for j, g in enumerate(gains):
             ratio = [r[g] / log[0][g] for r in log]
             label = g if k == 0 else None
-            axes[1].plot(sims, ratio, lw=1.2, ls=style, color=f"C{j}", label=label)
-    axes[0].set_xlabel("simulations (20 s rollouts)")
-    axes[0].set_ylabel("minibatch objective")
+            axes[2].plot(sims, ratio, lw=1.2, ls=style, color=f"C{j}", label=label)
+    axes[0].set_xlabel("simulations")
+    axes[0].set_ylabel("training minibatch objective")
     axes[0].legend()
     axes[1].set_xlabel("simulations")
-    axes[1].set_ylabel("gain / initial gain")
-    axes[1].set_title("line style: run (as on the left)", fontsize=8)
-    axes[1].legend(fontsize=7, ncol=2)
+    axes[1].set_ylabel("validation objective (exact form)")
+    axes[1].set_title("star: the kept (best validated) gains", fontsize=8)
+    axes[1].legend()
+    axes[2].set_xlabel("simulations")
+    axes[2].set_ylabel("gain / initial gain")
+    axes[2].set_title("line style: run (as on the left)", fontsize=8)
+    axes[2].legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def plot_runs(files, path: str | Path) -> None:
+    """`plot_logs` of gains files (their FILE.log.csv next to them), named by method:
+    ``python -c "from goflock_jax import tune; tune.plot_runs(['docs/tuned/pillars-grad.json',
+    'docs/tuned/pillars-cmaes.json'], 'docs/tuning/curves.png')"``."""
+    logs, vals, gains = {}, {}, None
+    for f in files:
+        data = json.loads(Path(f).read_text())
+        name = data["method"] + (f" ({data['gradient_estimator']})"
+                                 if data.get("gradient_estimator") else "")  # fmt: skip
+        logs[name] = read_log(log_path_for(f))
+        vals[name] = data.get("validation")
+        gains = gains or tuple(data["tuned"])
+    plot_logs(logs, path, gains, vals)

@@ -266,3 +266,30 @@ def test_tune_cli_refuses_bad_options_before_compiling(extra, message, monkeypat
     assert cli.main(["tune", "--quiet", *extra]) == 2
     err = capsys.readouterr().err
     assert "goflock: error:" in err and message in err, err
+
+
+def test_flight_comparison_uses_wilson_intervals_and_counts(tmp_path):
+    from scipy import stats
+
+    def summary(name, n, succ, coll, av):
+        row = {"n_runs": n, "success_rate": succ / n, "collision_rate": coll / n}
+        for key in ("CS", "D", "time_to_goal", "min_obstacle", "min_interagent"):
+            row[key] = {"mean": 1.0, "ci95": [0.9, 1.1]}
+        row["AV"] = {"mean": av, "ci95": [av - 0.01, av + 0.01]}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"goflock": row}))
+        return path
+
+    files = {
+        "paper": summary("paper", 256, 255, 1, 1.50),
+        "fast": summary("fast", 256, 250, 2, 1.7),
+        "good": summary("good", 256, 256, 0, 1.6),
+    }
+    out = tune.compare_flights(files, "paper")
+    ref = stats.binomtest(250, 256).proportion_ci(method="wilson")
+    assert out["fast"]["success_ci95"] == pytest.approx((ref.low, ref.high), rel=1e-6)
+    assert out["fast"]["beats_baseline"] == {
+        "AV_higher": True, "success_not_lower": False, "collisions_not_higher": False,
+        "all": False,
+    }  # fmt: skip
+    assert out["good"]["beats_baseline"]["all"]
