@@ -34,10 +34,11 @@ from goflock_jax.params import make_params
 
 
 def timed(fn, *args):
-    """(compiled call's output, seconds of one run after compiling, XLA temp bytes)."""
+    """(compiled call's output, seconds of one run after compiling, XLA temp bytes). One run
+    only: compiling is done by ``compile()``, and a batch of 10 s rollouts is long enough
+    that the first call's overheads do not matter."""
     compiled = jax.jit(fn).lower(*args).compile()
     stats = compiled.memory_analysis()
-    jax.block_until_ready(compiled(*args))  # warm
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     return out, time.perf_counter() - t0, int(stats.temp_size_in_bytes) if stats else None
