@@ -82,6 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
     ap.add_argument("--truncate", type=float, default=tune.Estimator.truncate_s)
     ap.add_argument("--tolerance", type=float, default=0.25)
+    ap.add_argument("--collision-weight", type=float, default=tune.Objective.w_collision,
+                    help="the objective's collision step K (0: measure the smooth terms only)")
     ap.add_argument("--json", metavar="FILE", help="write the measurements here")
     ap.add_argument("--table", metavar="FILE", help="print the markdown table of a --json file")
     args = ap.parse_args(argv)
@@ -97,6 +99,7 @@ def main(argv=None) -> int:
     settings = tune.TuneSettings(
         scenario="pillars", n_scenarios=args.scenarios, batch=args.scenarios,
         t_max=args.horizon, temperature=args.temperature, tuned=tuned,
+        objective=tune.Objective(w_collision=args.collision_weight),
     )  # fmt: skip
     tune.validate_settings(settings)
     cfg = tune.tuning_config(settings)

@@ -34,16 +34,20 @@ speed limit, the paper's experimental variable: tuning it would just fly faster)
 (the obstacle inflation enters perception only, so it has no gradient). ``--tune`` picks a
 subset, φmax included.
 
-Gradient tuning: optax.chain(clip_by_global_norm, adam) on the mean objective of a minibatch
-of ``batch`` training scenarios per step (smooth form, ``rollout_scan``; jax.checkpoint per
-perception period). Evolution strategies (CMA-ES, SNES, OpenAI-ES from evosax): each generation
-evaluates the population (plus the current mean, logged as "loss") on one minibatch of
-``batch`` scenarios shared by every member (common random numbers) in one vmapped call of the
-exact form (temperature 0, the while-loop ``rollout``). The tuned gains are the last Adam
-iterate, or the final mean of the search distribution.
+Gradient tuning: optax.chain(clip_by_global_norm, adam) on an estimate (`Estimator`) of the
+gradient of the mean objective of a minibatch of ``batch`` training scenarios per step (smooth
+form): randomized smoothing (zeroth order, the default), or autodiff through ``rollout_scan``
+(jax.checkpoint per perception period), plain, per-scenario clipped, trimmed or truncated.
+Evolution strategies (CMA-ES, SNES, OpenAI-ES from evosax): each generation evaluates the
+population (plus the current mean, logged as "loss") on one minibatch of ``batch`` scenarios
+shared by every member (common random numbers) in one vmapped call of the exact form
+(temperature 0, the while-loop ``rollout``). With a validation set (``n_val``), the current
+gains (iterate or ES mean) are evaluated on it in the exact form every ``val_every`` steps and
+after the last, and the tuned gains are the best validated ones; without, the last ones.
 
-The known maps of the training scenarios (rasterised and planned once, they depend only on the
-world and δ) are computed once per tuning run and passed to every rollout.
+The known maps of the training scenarios (rasterised and planned, they depend only on the
+world and δ) are computed when a minibatch first draws the scenario (`LazyScenarios`) and
+passed to every rollout.
 """
 
 from __future__ import annotations
@@ -277,8 +281,8 @@ class TuneSettings:
     temperature  smooth-surrogate temperature of the gradient method (ES use the exact form)
     lr, clip     Adam learning rate (in z: relative change per step) and global-norm clip
     popsize      ES population; sigma: initial ES step size in z
-    estimator    the grad method's gradient estimator (`Estimator`; smoothed: measured best
-                 by bench/grad.py, docs/tuning.md)
+    estimator    the grad method's gradient estimator (`Estimator`; bench/grad.py measures
+                 them against finite differences, docs/tuning.md has the table)
     n_val        validation scenarios (0: none), seed ``val_seed`` (default seed + 1000),
                  evaluated on the exact objective (temperature 0) every ``val_every`` steps
                  and after the last; the tuned gains are the best validated ones
