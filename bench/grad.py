@@ -82,8 +82,12 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
     ap.add_argument("--truncate", type=float, default=tune.Estimator.truncate_s)
     ap.add_argument("--tolerance", type=float, default=0.25)
-    ap.add_argument("--collision-weight", type=float, default=tune.Objective.w_collision,
-                    help="the objective's collision step K (0: measure the smooth terms only)")
+    ap.add_argument(
+        "--collision-weight",
+        type=float,
+        default=tune.Objective.w_collision,
+        help="the objective's collision step K (0: measure the smooth terms only)",
+    )
     ap.add_argument("--json", metavar="FILE", help="write the measurements here")
     ap.add_argument("--table", metavar="FILE", help="print the markdown table of a --json file")
     args = ap.parse_args(argv)
