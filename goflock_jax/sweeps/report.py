@@ -52,7 +52,36 @@ SIMILAR_MARGIN = 0.10
 
 # Hand-written explanations (keyed by a section or a cell), written after reading the
 # measured numbers; the numbers themselves are generated.
-NOTES: dict[str, str] = {}
+NOTES: dict[str, str] = {
+    "status": (
+        "**State of this page.** The studies run from one script, one after another, each "
+        "resumable: exp2, ablation, exp1, forest, then the readings (code of commit 93b0405 of "
+        "branch fidelity-apf; the script is in the lead's report). This page was generated "
+        "while they ran, at the deadline of 2026-12-17 01:35 UTC: the run-count table says "
+        "which cells are complete; a cell marked 'not reached' is partial (its figures count "
+        "the runs it has), and the cells and sections that say 'not run' were still queued. "
+        "`python -m goflock_jax.sweeps.report --results RESULTS` after the sweeps finish "
+        "updates every number."
+    ),
+    "discussion": (
+        "*Depth perception and the Baseline.* With the known map the Baseline (eq. 5 along "
+        "p̂(i−w2), `baseline_eq5 = true`) crosses the random pillar field almost without "
+        "collision; with each drone's depth map it touches a pillar in about half of its "
+        "runs, while GO-Flock touches none (why the Baseline's voxel w2 fails it was not "
+        "inspected run by run). Under contact those flights go on and nearly all arrive, so "
+        "Table 2 averages them; over all runs the Baseline's D and CS land on the paper's "
+        "(3.20 ± 0.47, 0.74 ± 0.10), its AV stays above the paper's 0.98 m/s.\n\n"
+        "*Exp. 2's D claim depends on perception.* With depth maps GO-Flock's D is below the "
+        "Baseline's with a CI that excludes 0, but by less than a tenth of a metre, far from "
+        "the paper's 2.60 vs 3.20; with the known map the Baseline flies as one tight group "
+        "and its D is the lower one. CS and AV favour GO-Flock under both. Our GO-Flock D "
+        "stays near 3.1 m whatever the perception: the tangent waypoints split the 9 drones "
+        "around pillars (Fig. 4A's behaviour), which the paper calls occasional.\n\n"
+        "*The readings.* The readings table says, claim by claim, which of the unstated "
+        "choices move a verdict; where its cells say 'not run' the sweep had not reached them "
+        "at the deadline."
+    ),
+}
 
 
 # --------------------------------------------------------------------------------------------
