@@ -26,8 +26,6 @@ def args_of(module, argv, runs):
     return p.parse_args(argv)
 
 
-
-
 def test_each_sweep_fixes_the_papers_settings(tmp_path):
     out = ["--out", str(tmp_path)]
     s1 = exp1.studies(args_of(exp1, out, 200))
