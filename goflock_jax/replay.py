@@ -162,7 +162,8 @@ def fly(
         m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
         m["planner_converged"] = np.asarray(traj.planner_converged)
         for i, (run, name) in enumerate(zip(ids, names, strict=True)):
-            row = experiment._row(controller, run, name, {k: v[i] for k, v in m.items()})
+            values = {k: v[i] for k, v in m.items()}
+            row = experiment._row(cfg, run, name, values, experiment.undefined_metrics(worlds[i]))
             n = int(np.sum(np.asarray(traj.active[i])))  # the ticks the episode ran
             flights.append(
                 Flight(
