@@ -13,27 +13,13 @@ import numpy as np
 import pytest
 
 from goflock_jax import cli, experiment, parallel
-from goflock_jax import world as world_lib
 
 TINY = ["--set", "t_max=2", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
         "--set", "path_steps=24", "--quiet"]  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def world_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("w") / "tiny.json"
-    w = world_lib.make_world(
-        boxes=[{"center": [12.0, 0.3, 0.0], "size": [1.0, 4.0, 100.0], "yaw": 0.0}],
-        bounds=[[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]],
-        starts=[[3.0, -2.0, 3.0], [3.0, 1.0, 3.0], [5.5, 0.0, 3.0]],
-        goal=[21.0, 0.0, 3.0],
-    )
-    world_lib.save_world(w, path)
-    return str(path)
-
-
 def _args(world_file, out, runs=4, chunk=2):
-    return ["run", "--world", world_file, "--runs", str(runs), "--chunk", str(chunk),
+    return ["run", "--world", str(world_file), "--runs", str(runs), "--chunk", str(chunk),
             "--set", "pos_noise_std=0.1", "--out", str(out), *TINY]  # fmt: skip
 
 

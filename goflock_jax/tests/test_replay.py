@@ -31,19 +31,6 @@ DEPTH_CFG = Config(
 
 
 @pytest.fixture(scope="module")
-def world_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("w") / "tiny.json"
-    w = world_lib.make_world(
-        boxes=[{"center": [12.0, 0.3, 0.0], "size": [1.0, 4.0, 100.0], "yaw": 0.0}],
-        bounds=[[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]],
-        starts=[[3.0, -2.0, 3.0], [3.0, 1.0, 3.0], [5.5, 0.0, 3.0]],
-        goal=[21.0, 0.0, 3.0],
-    )
-    world_lib.save_world(w, path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def known_study(world_file, tmp_path_factory):
     """3 runs in chunks of 2 (run 2 is in a padded chunk), with the first run's video."""
     out = tmp_path_factory.mktemp("known")
