@@ -54,14 +54,13 @@ SIMILAR_MARGIN = 0.10
 # measured numbers; the numbers themselves are generated.
 NOTES: dict[str, str] = {
     "status": (
-        "**State of this page.** The studies run from one script, one after another, each "
-        "resumable: exp2, ablation, exp1, forest, then the readings (code of commit 93b0405 of "
-        "branch fidelity-apf; the script is in the lead's report). This page was generated "
-        "while they ran, at the deadline of 2026-12-17 01:35 UTC: the run-count table says "
-        "which cells are complete; a cell marked 'not reached' is partial (its figures count "
-        "the runs it has), and the cells and sections that say 'not run' were still queued. "
-        "`python -m goflock_jax.sweeps.report --results RESULTS` after the sweeps finish "
-        "updates every number."
+        "**State of this page.** The sweeps ran one after another, each with `--resume` "
+        "(exp2, ablation, exp1, forest, then the readings; the commands are in README.md), on "
+        "this machine, and this page was generated before all of them had finished: the "
+        "run-count table says which cells are complete; a cell marked 'not reached' is partial "
+        "(its figures count the runs it has), and the cells and sections that say 'not run' "
+        "were still queued. `python -m goflock_jax.sweeps.report --results RESULTS` after the "
+        "sweeps finish updates every number."
     ),
     "discussion": (
         "*Depth perception and the Baseline.* With the known map the Baseline (eq. 5 along "
@@ -554,8 +553,10 @@ def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
         parts = [f"{pct(s['success_rate'])} at {v:.0f} m/s (n {s['n_runs']})"
                  for v, s in forest.items()]  # fmt: skip
         ok = len(forest) == 2 and all(s["success_rate"] >= 0.85 for s in forest.values())
+        # until both speeds have flown, the claim has no verdict
+        said = verdict(ok) if len(forest) == 2 else "incomplete (both speeds not yet flown):"
         lines.append(
-            f"| Forest: ≈ 90 % success at both speeds (read: ≥ 85 %) | {verdict(ok)} "
+            f"| Forest: ≈ 90 % success at both speeds (read: ≥ 85 %) | {said} "
             f"{', '.join(parts)} | | |"
         )
     lines.append("")
