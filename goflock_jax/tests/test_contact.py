@@ -267,16 +267,16 @@ def test_rigid_body_pushed_into_a_wall_stops_at_the_point_mass_answer_and_slides
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("dynamics", "seeds", "t_max"), [
-    ("point", (21, 22), 45.0),
-    # MJX is slow on CPU: 12 s of run 0 of `goflock run` (world seed 2968811710), which reaches
-    # the first pillars by then (README, Measured)
-    ("mjx", (world_seed(0, 0),), 12.0),
+@pytest.mark.parametrize(("dynamics", "seeds", "t_max", "layout"), [
+    ("point", (21, 22), 45.0, "random"),
+    # MJX is slow on CPU: 12 s of world seed 2968811710 (run 0 of `goflock run`) in the lattice
+    # field, where the flock reaches the first pillars by then
+    ("mjx", (world_seed(0, 0),), 12.0, "lattice"),
 ])  # fmt: skip
 def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
-    dynamics, seeds, t_max
+    dynamics, seeds, t_max, layout
 ):
-    worlds = world_lib.scenario_batch("pillars", seeds)
+    worlds = world_lib.scenario_batch("pillars", seeds, layout=layout)
     cfg = dataclasses.replace(
         Config(), controller="baseline", baseline_eq5=False, collision_response="contact",
         dynamics=dynamics, t_max=t_max,
