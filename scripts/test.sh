@@ -19,8 +19,8 @@ part() {  # part NAME COMMAND...: run it, record its wall time
 part "lint" bash -c "ruff check . && ruff format --check ."
 part "default suite" python -m pytest -q "$@"
 part "pure JAX (GOFLOCK_NATIVE=0)" env GOFLOCK_NATIVE=0 python -m pytest -q "$@" \
-    goflock_jax/tests/test_depth_perception.py goflock_jax/tests/test_grid_astar.py \
-    goflock_jax/tests/test_occupancy.py goflock_jax/tests/test_native_fallback.py \
-    goflock_jax/tests/test_sim.py
+    tests/test_depth_perception.py tests/test_grid_astar.py \
+    tests/test_occupancy.py tests/test_native_fallback.py \
+    tests/test_sim.py
 part "slow" python -m pytest -q -m slow "$@"
 printf '%s\n' "${times[@]}"

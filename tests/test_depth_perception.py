@@ -12,33 +12,13 @@ import pytest
 from goflock_jax import depth_perception as dp
 from goflock_jax import sim
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params, validate_config
-from goflock_jax.raycast_depth import Camera
+from goflock_jax.params import validate_config
 
-CAM = Camera(width=16, height=12)
-CFG = dataclasses.replace(
-    Config(), perception="depth", camera=CAM, map_shape=(24, 24, 8), grid_cell=0.5,
-    grid_shape=(32, 24, 8), t_max=1.0, n_neighbours=1, path_steps=32, segment_samples=16,
-)  # fmt: skip
-PARAMS = make_params()
-BOUNDS = [[-4.0, -6.0, 0.0], [12.0, 6.0, 4.0]]
-
-
-def make(boxes, starts, goal):
-    return world_lib.make_world(
-        boxes=boxes, bounds=BOUNDS, starts=starts, goal=goal, capacity=(2, 1, 1)
-    )
-
-
-def wall_box(x=2.5, half_width=2.0):
-    return {"center": [x, 0.0, 0.0], "size": [0.5, 2 * half_width, 100.0], "yaw": 0.0}
-
-
-def far_box():
-    return {"center": [100.0, 100.0, 0.0], "size": [1.0, 1.0, 1.0], "yaw": 0.0}
-
-
-STARTS = [[0.0, 0.0, 2.0], [-2.0, 1.0, 2.0]]
+from helpers import DEPTH_CFG as CFG
+from helpers import DEPTH_PARAMS as PARAMS
+from helpers import DEPTH_STARTS as STARTS
+from helpers import depth_world as make
+from helpers import far_box, wall_box
 
 
 @jax.jit

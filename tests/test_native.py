@@ -264,13 +264,14 @@ def test_depth_rollout_same_with_and_without_kernels(monkeypatch):
     import dataclasses
 
     from goflock_jax import sim
-    from goflock_jax.tests import test_depth_perception as tdp
 
-    cfg = dataclasses.replace(tdp.CFG, t_max=2.0)
-    world = tdp.make([tdp.wall_box(x=3.0), tdp.far_box()], tdp.STARTS, [8.0, 0.5, 2.0])
+    from helpers import DEPTH_CFG, DEPTH_PARAMS, DEPTH_STARTS, depth_world, far_box, wall_box
+
+    cfg = dataclasses.replace(DEPTH_CFG, t_max=2.0)
+    world = depth_world([wall_box(x=3.0), far_box()], DEPTH_STARTS, [8.0, 0.5, 2.0])
 
     def fly():  # a fresh trace each time: the path is chosen while tracing
-        run = jax.jit(lambda w, k: sim.rollout(tdp.PARAMS, cfg, w, k))
+        run = jax.jit(lambda w, k: sim.rollout(DEPTH_PARAMS, cfg, w, k))
         return run(world, jax.random.PRNGKey(3))
 
     with_kernels = fly()

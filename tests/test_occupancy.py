@@ -13,7 +13,8 @@ import scipy.ndimage
 from goflock_jax import native
 from goflock_jax import occupancy as oc
 from goflock_jax import raycast_depth as rd
-from goflock_jax.tests.test_raycast_depth import make_world, rays_f64
+
+from helpers import make_world, rays_f64
 
 CAM = rd.Camera(width=32, height=24)
 CELL = 0.2

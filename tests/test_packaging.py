@@ -14,7 +14,8 @@ import goflock_jax
 from goflock_jax import cli, extras
 from goflock_jax.params import Config, validate_config
 
-PYPROJECT = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+ROOT = Path(__file__).resolve().parents[1]
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 PROJECT = PYPROJECT["project"]
 
 
@@ -101,3 +102,38 @@ def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
     assert cli.main(args) == 2
     assert "goflock_jax[tune]" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # refused before any flight
+
+
+def _wheel_packages() -> list[str]:
+    """The packages setuptools puts in the wheel, by the pyproject's own find rule."""
+    from setuptools import find_packages
+
+    rule = PYPROJECT["tool"]["setuptools"]["packages"]["find"]
+    return find_packages(str(ROOT), include=rule["include"], exclude=rule.get("exclude", ()))
+
+
+def test_wheel_holds_the_package_without_tests_or_sweeps():
+    """tests/ and the study files in sweeps/ sit beside the package, not in it."""
+    packages = _wheel_packages()
+    assert "goflock_jax" in packages
+    assert not [p for p in packages if p.split(".")[0] in ("tests", "sweeps")], packages
+    assert (ROOT / "tests" / "conftest.py").exists() and not (
+        ROOT / "goflock_jax" / "tests"
+    ).exists()
+    assert list((ROOT / "sweeps").glob("*.toml")) and not (ROOT / "goflock_jax" / "sweeps").exists()
+
+
+@pytest.mark.slow
+def test_built_wheel_has_no_tests_or_sweeps(tmp_path):
+    """Build the wheel (no network: the build backend is already installed) and list it."""
+    import zipfile
+
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+           "-w", str(tmp_path), str(ROOT)]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    (wheel,) = tmp_path.glob("goflock_jax-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "goflock_jax/cli.py" in names and "goflock_jax/native/wavefront.cc" in names
+    assert not [n for n in names if n.startswith(("tests/", "sweeps/", "goflock_jax/tests/"))]
+    assert not [n for n in names if n.endswith(".toml") and "sweeps" in n]

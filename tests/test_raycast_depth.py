@@ -15,35 +15,10 @@ from scipy.spatial.transform import Rotation
 from goflock_jax import raycast_depth as rd
 from goflock_jax.types import World
 
+from helpers import make_world, rays_f64
+
 SMALL = rd.Camera(width=32, height=24)  # keeps the mj_ray loops short
 render = jax.jit(rd.render_depth, static_argnums=1)
-
-
-def make_world(boxes=(), cyls=(), ells=(), pad=1):
-    """World from lists of (centre, size, yaw[, mask]), (x, y, r, zmin, zmax[, mask]) and
-    (centre, radii[, mask]); each type padded with ``pad`` masked-out entries."""
-
-    def col(items, n, fn, dtype=np.float32):
-        rows = [fn(it) for it in items] + [fn(None)] * pad
-        return np.asarray(rows, dtype).reshape((len(items) + pad,) + n)
-
-    boxes, cyls, ells = list(boxes), list(cyls), list(ells)
-    return World(
-        box_center=col(boxes, (3,), lambda b: b[0] if b else (0, 0, 0)),
-        box_size=col(boxes, (3,), lambda b: b[1] if b else (1, 1, 1)),
-        box_yaw=col(boxes, (), lambda b: b[2] if b else 0.0),
-        box_mask=col(boxes, (), lambda b: (b[3] if len(b) > 3 else True) if b else False, bool),
-        cyl_center=col(cyls, (2,), lambda c: c[:2] if c else (0, 0)),
-        cyl_radius=col(cyls, (), lambda c: c[2] if c else 1.0),
-        cyl_z=col(cyls, (2,), lambda c: c[3:5] if c else (0, 1)),
-        cyl_mask=col(cyls, (), lambda c: (c[5] if len(c) > 5 else True) if c else False, bool),
-        ell_center=col(ells, (3,), lambda e: e[0] if e else (0, 0, 0)),
-        ell_radii=col(ells, (3,), lambda e: e[1] if e else (1, 1, 1)),
-        ell_mask=col(ells, (), lambda e: (e[2] if len(e) > 2 else True) if e else False, bool),
-        bounds=np.array([[-20, -20, 0], [20, 20, 10]], np.float32),
-        starts=np.zeros((1, 3), np.float32),
-        goal=np.array([10, 0, 2], np.float32),
-    )
 
 
 def world_to_mjcf(world: World, spheres=(), sphere_radius=0.15) -> str:
@@ -70,20 +45,6 @@ def world_to_mjcf(world: World, spheres=(), sphere_radius=0.15) -> str:
         geoms.append(f'<geom type="sphere" pos="{p[0]} {p[1]} {p[2]}" size="{sphere_radius}"/>')
     body = "\n".join(geoms)
     return f'<mujoco><compiler angle="radian"/><worldbody>{body}</worldbody></mujoco>'
-
-
-def rays_f64(camera):
-    """Independent float64 pixel rays (camera frame)."""
-    out = np.zeros((camera.height, camera.width, 3))
-    th = math.tan(math.radians(camera.fov_h) / 2)
-    tv = math.tan(math.radians(camera.fov_v) / 2)
-    for r in range(camera.height):
-        for c in range(camera.width):
-            y = -((c + 0.5) / camera.width * 2 - 1) * th
-            z = -((r + 0.5) / camera.height * 2 - 1) * tv
-            d = np.array([1.0, y, z])
-            out[r, c] = d / np.linalg.norm(d)
-    return out
 
 
 def mj_depth(xml, camera, position, rotation):
