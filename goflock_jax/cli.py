@@ -1,6 +1,8 @@
 """Command line: ``goflock run`` (a Monte-Carlo study, a thin layer over `experiment`),
-``goflock tune`` (gain tuning, a thin layer over `tune`) and ``goflock replay`` (one run of a
-study flown again as a video, a Rerun recording or its metrics, a thin layer over `replay`)."""
+``goflock tune`` (gain tuning, a thin layer over `tune`), ``goflock replay`` (one run of a
+study flown again as a video, a Rerun recording or its metrics, a thin layer over `replay`),
+``goflock sweep`` (a study file of several cells, `studies.sweep`) and ``goflock report`` (the
+results page, `studies.report`)."""
 
 from __future__ import annotations
 
@@ -122,7 +124,59 @@ def build_parser() -> argparse.ArgumentParser:
     add_parallel_options(run)
     _add_tune_parser(sub)
     _add_replay_parser(sub)
+    _add_sweep_parser(sub)
+    _add_report_parser(sub)
     return parser
+
+
+def _add_sweep_parser(sub) -> None:
+    s = sub.add_parser("sweep", help="run a study file (sweeps/*.toml, see docs/sweeps.md)")
+    s.add_argument("file", metavar="FILE.toml", help="the sweep file")
+    s.add_argument("--out", default=None, help="output folder (default results/NAME)")
+    s.add_argument("--runs", type=int, default=None, help="runs per cell (default: the file's)")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    s.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a Params or Config field in every cell")  # fmt: skip
+    s.add_argument("--cells", default=None, metavar="PATTERN[,PATTERN...]",
+                   help="only the cells matching these (fnmatch: 'beta-*/exp2')")  # fmt: skip
+    s.add_argument("--controllers", default=None, metavar="NAME[,NAME...]",
+                   help="run only these of each cell's controllers")  # fmt: skip
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def sweep_main(args, argv) -> int:
+    from goflock_jax.studies import sweep as sweep_lib
+
+    try:
+        sweep = sweep_lib.load_sweep(args.file, args.runs, args.set, args.cells, args.controllers)
+        out = args.out or f"results/{sweep.name}"
+        command = "goflock " + " ".join(sys.argv[1:] if argv is None else argv)
+        sweep_lib.run_sweep(sweep, out, args.resume, not args.quiet, command)
+    except (ValueError, MissingExtra) as err:
+        print(f"goflock: error: {err}", file=sys.stderr)
+        return 2
+    print(f"\nwrote {out}/ ({len(sweep.cells)} cells) and {out}/sweep.json")
+    return 0
+
+
+def _add_report_parser(sub) -> None:
+    r = sub.add_parser("report", help="regenerate docs/results.md from the committed data")
+    r.add_argument("--results", default=None, metavar="DIR",
+                   help="first collect the sweep outputs DIR/<sweep>/ into --data")  # fmt: skip
+    r.add_argument("--data", default="docs/results/data", help="the committed summaries")
+    r.add_argument("--sweeps", default="sweeps", help="the sweep files (which cell feeds what)")
+    r.add_argument("--notes", default="docs/results-notes.md", help="the hand-written notes")
+    r.add_argument("--out", default="docs/results.md")
+
+
+def report_main(args) -> int:
+    from goflock_jax.studies import report
+
+    try:
+        return report.write(args.results, args.data, args.sweeps, args.notes, args.out)
+    except ValueError as err:
+        print(f"goflock: error: {err}", file=sys.stderr)
+        return 2
 
 
 def _add_replay_parser(sub) -> None:
@@ -389,6 +443,10 @@ def main(argv=None) -> int:
         return tune_main(args)
     if args.command == "replay":
         return replay_main(args)
+    if args.command == "sweep":
+        return sweep_main(args, argv)
+    if args.command == "report":
+        return report_main(args)
     from goflock_jax.experiment import format_table, run_study
 
     try:

@@ -1,0 +1,311 @@
+"""Studies as declarative files: a sweep file (TOML, see docs/sweeps.md) names its cells, each
+one `experiment.Study` run into ``OUT/<cell>/`` with `experiment.run_study` (incremental
+``runs.csv``, ``summary.json``, ``figure.png``; ``resume`` continues an interrupted sweep).
+``OUT/sweep.json`` records the command, the measured wall time per cell (summed over resumed
+sessions) and the machine.
+
+    goflock sweep sweeps/exp2.toml [--out DIR] [--runs N] [--resume] [--set FIELD=VALUE]
+
+Every key and value of the file is checked, and every cell built and validated, before the
+first cell compiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import json
+import os
+import platform
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+
+from goflock_jax import world as world_lib
+from goflock_jax.checks import check_delta
+from goflock_jax.cli import _parse_set, _split_settings
+from goflock_jax.experiment import Study, format_table, run_study
+from goflock_jax.params import (
+    CONTROLLERS,
+    Config,
+    load_params,
+    make_params,
+    params_to_dict,
+    validate_config,
+)
+
+DEFAULT_CHUNK = 16  # scenarios per compiled batch (at most a cell's runs)
+
+# The keys of a sweep file and of its cells, with their types (the text says what each is).
+TOP_KEYS = {
+    "name": (str, "the study's name (default: the file name); OUT defaults to results/NAME"),
+    "description": (str, "what the study measures"),
+    "runs": (int, "runs per cell (each cell may override; --runs overrides all)"),
+    "seed": (int, "study seed (each cell may override)"),
+    "chunk": (int, f"scenarios per compiled batch (default {DEFAULT_CHUNK})"),
+    "parts": (dict, "named fragments of cells, merged into the cells that list them"),
+    "cells": (dict, "the cells, in run order: [cells.KEY] tables"),
+}
+CELL_KEYS = {
+    "parts": (list, "names of [parts.NAME] merged in order before the cell's own keys"),
+    "scenario": (str, f"a generated scenario, one of {sorted(world_lib.SCENARIOS)}"),
+    "worlds": (list, "world files (JSON), paths relative to the sweep file"),
+    "controllers": (list, f"controller names, of {list(CONTROLLERS)}"),
+    "agents": (int, "drones per generated scenario (default: the scenario's)"),
+    "runs": (int, "runs of this cell (per world file)"),
+    "seed": (int, "study seed of this cell"),
+    "gains": (str, "a gains file (JSON, goflock tune's output), relative to the sweep file"),
+    "settings": (dict, "Params / Config fields by their --set names (camera.width dotted)"),
+    "report": (str, "the results-page entry this cell feeds (e.g. exp2:reported)"),
+    "figure": (str, "copy this cell's figure.png to docs/results/FIGURE.png"),
+    "same_as": (str, "SWEEP/CELL of another sweep that runs the identical study"),
+}
+PART_KEYS = {k: v for k, v in CELL_KEYS.items() if k != "parts"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One cell of a sweep: its study and where it feeds the results page."""
+
+    key: str
+    study: Study
+    report: str | None = None
+    figure: str | None = None
+    same_as: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    name: str
+    path: Path
+    description: str
+    runs: int
+    cells: dict[str, Cell]
+
+
+def _check_keys(where: str, table: dict, allowed: dict) -> None:
+    for key, value in table.items():
+        if key not in allowed:
+            raise ValueError(f"{where}: unknown key {key!r}; allowed: {list(allowed)}")
+        kind = allowed[key][0]
+        ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+        if not ok:
+            raise ValueError(
+                f"{where}: {key} = {value!r} must be a {kind.__name__} ({allowed[key][1]})"
+            )
+        if kind is list and not all(isinstance(x, str) for x in value):
+            raise ValueError(f"{where}: {key} = {value!r} must be a list of strings")
+        if kind is int and value < 1 and key != "seed":
+            raise ValueError(f"{where}: {key} = {value} must be an integer >= 1")
+
+
+def _merge(where: str, parts: dict, cell: dict) -> dict:
+    """The cell's parts in order, then its own keys; ``settings`` merge field by field."""
+    merged: dict = {}
+    for name in cell.get("parts", []):
+        if name not in parts:
+            raise ValueError(f"{where}: parts: unknown part {name!r}; defined: {list(parts)}")
+    layers = [parts[name] for name in cell.get("parts", [])] + [cell]
+    for layer in layers:
+        for key, value in layer.items():
+            if key == "settings":
+                merged["settings"] = {**merged.get("settings", {}), **value}
+            elif key != "parts":
+                merged[key] = value
+    return merged
+
+
+def _flatten_settings(settings: dict, prefix: str = "") -> dict:
+    """{"camera": {"width": 96}} -> {"camera.width": 96}, as --set camera.width=96."""
+    flat = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            flat.update(_flatten_settings(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _build_cell(
+    where: str, base: Path, spec: dict, top: dict, user: dict, runs: int | None, controllers
+) -> tuple[Study, int]:
+    scenario, worlds = spec.get("scenario"), spec.get("worlds")
+    if (scenario is None) == (worlds is None):
+        raise ValueError(f"{where}: give exactly one of scenario = NAME or worlds = [FILE, ...]")
+    if scenario is not None and scenario not in world_lib.SCENARIOS:
+        raise ValueError(
+            f"{where}: scenario = {scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}"
+        )
+    world_files = tuple(str((base / w).resolve()) for w in worlds or ())
+    for f in world_files:
+        if not Path(f).exists():
+            raise ValueError(f"{where}: worlds: no such file {f}")
+    chosen = tuple(spec.get("controllers", ["goflock"]))
+    bad = [c for c in chosen if c not in CONTROLLERS]
+    if bad or not chosen:
+        raise ValueError(f"{where}: controllers = {list(chosen)}; allowed: {list(CONTROLLERS)}")
+    if controllers:
+        unknown = [c for c in controllers if c not in chosen]
+        if unknown:
+            raise ValueError(f"--controllers {','.join(controllers)}: this cell runs {chosen}")
+        chosen = tuple(controllers)
+    try:
+        param_over, cfg_over = _split_settings(_flatten_settings(spec.get("settings", {})))
+    except ValueError as err:
+        raise ValueError(f"{where}: settings: {err}") from None
+    user_params, user_cfg = user
+    param_over.update(user_params)
+    cfg_over.update(user_cfg)
+    if scenario is not None:
+        cfg_over.setdefault("grid_shape", world_lib.SCENARIO_GRID[scenario])
+    else:
+        cell_size = cfg_over.get("grid_cell", Config.grid_cell)
+        shapes = [
+            world_lib.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell_size)
+            for f in world_files
+        ]
+        cfg_over.setdefault("grid_shape", tuple(max(s[i] for s in shapes) for i in range(3)))
+    n_runs = runs if runs is not None else spec.get("runs", top.get("runs"))
+    if n_runs is None:
+        raise ValueError(f"{where}: no runs (set runs = N at the top or in the cell)")
+    seed = spec.get("seed", top.get("seed", 0))
+    agents = spec.get("agents")
+    try:
+        gains = params_to_dict(load_params(base / spec["gains"])) if "gains" in spec else {}
+        params = make_params(**{**gains, **param_over})
+        cfg = dataclasses.replace(Config(), **cfg_over)
+        for c in chosen:
+            validate_config(dataclasses.replace(cfg, controller=c), n_agents=agents)
+        check_delta(params, cfg)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {err}") from None
+    chunk = top.get("chunk", DEFAULT_CHUNK)
+    study = Study(
+        params=params, cfg=cfg, controllers=chosen, scenario=scenario, world_files=world_files,
+        n_agents=agents, runs=n_runs, seed=seed,
+        chunk=max(1, min(chunk, n_runs * max(1, len(world_files)))),
+    )  # fmt: skip
+    return study, n_runs
+
+
+def load_sweep(
+    path: str | Path,
+    runs: int | None = None,
+    sets: list[str] | tuple[str, ...] = (),
+    cells: str | None = None,
+    controllers: str | None = None,
+) -> Sweep:
+    """Read and check a sweep file; every cell's Study is built (nothing compiles).
+
+    runs         overrides every cell's runs
+    sets         FIELD=VALUE overrides on top of every cell's settings
+    cells        run only the cells matching these comma-separated patterns (fnmatch)
+    controllers  run only these of each cell's controllers (comma-separated)
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"sweep file {path}: no such file")
+    try:
+        top = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    _check_keys(str(path), top, TOP_KEYS)
+    if runs is not None and runs < 1:
+        raise ValueError(f"--runs {runs} must be an integer >= 1")
+    parts = top.get("parts", {})
+    for name, part in parts.items():
+        if not isinstance(part, dict):
+            raise ValueError(f"{path}: parts.{name} must be a table")
+        _check_keys(f"{path}: parts.{name}", part, PART_KEYS)
+    specs = top.get("cells", {})
+    if not specs:
+        raise ValueError(f"{path}: no cells (add [cells.KEY] tables)")
+    keys = list(specs)
+    if cells is not None:
+        patterns = [p.strip() for p in cells.split(",") if p.strip()]
+        keys = [k for k in keys if any(fnmatch.fnmatchcase(k, p) for p in patterns)]
+        if not keys:
+            raise ValueError(f"--cells {cells!r} matches no cell of {path}; cells: {list(specs)}")
+    chosen = tuple(c.strip() for c in (controllers or "").split(",") if c.strip())
+    try:
+        user = _split_settings(_parse_set(list(sets)))
+    except ValueError as err:
+        raise ValueError(f"--set: {err}") from None
+    built = {}
+    for key in keys:
+        where = f"{path}: cells.{key}"
+        if not isinstance(specs[key], dict):
+            raise ValueError(f"{where} must be a table")
+        _check_keys(where, specs[key], CELL_KEYS)
+        spec = _merge(where, parts, specs[key])
+        study, _ = _build_cell(where, path.parent, spec, top, user, runs, chosen)
+        built[key] = Cell(key, study, spec.get("report"), spec.get("figure"), spec.get("same_as"))
+    return Sweep(
+        name=top.get("name", path.stem), path=path, description=top.get("description", ""),
+        runs=top.get("runs", 0), cells=built,
+    )  # fmt: skip
+
+
+def run_sweep(
+    sweep: Sweep, out: str | Path, resume: bool = False, progress: bool = True, command=""
+) -> dict:
+    """Run each cell into OUT/<key>/ and write OUT/sweep.json after each; returns the
+    summaries by cell."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    record_path = out / "sweep.json"
+    previous = json.loads(record_path.read_text()) if resume and record_path.exists() else {}
+    summaries, wall = {}, dict(previous.get("wall_s", {}))
+    for key, cell in sweep.cells.items():
+        t0 = time.perf_counter()
+        summaries[key] = run_study(cell.study, out / key, resume=resume, progress=progress)
+        wall[key] = wall.get(key, 0.0) * bool(resume) + time.perf_counter() - t0
+        if summaries[key]:  # empty on the worker processes of a multi-process run
+            print(f"\n== {sweep.name}/{key} ({wall[key]:.0f} s)\n{format_table(summaries[key])}")
+        _write_record(record_path, sweep, command, wall)
+    return summaries
+
+
+def _write_record(path: Path, sweep: Sweep, command: str, wall: dict) -> None:
+    record = {
+        "sweep": sweep.name,
+        "file": str(sweep.path),
+        "command": command,
+        "studies": list(sweep.cells),
+        "finished": [k for k in sweep.cells if k in wall],
+        "wall_s": wall,
+        "wall_s_total": float(sum(wall.values())),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+        },
+    }
+    path.write_text(json.dumps(record, indent=2) + "\n")
+
+
+def report_index(sweep_dir: str | Path) -> dict:
+    """{"report entry": Cell-like dict} over every sweep file in ``sweep_dir``: for each cell
+    with ``report = ...``, its sweep name, key, figure and same_as; plus "_sweeps", the sweep
+    names with their runs per cell, in file order. Reads the files only (builds no Study)."""
+    index: dict = {"_sweeps": {}}
+    for path in sorted(Path(sweep_dir).glob("*.toml")):
+        top = tomllib.loads(path.read_text())
+        name = top.get("name", path.stem)
+        index["_sweeps"][name] = top.get("runs", 0)
+        parts = top.get("parts", {})
+        for key, spec in top.get("cells", {}).items():
+            merged = _merge(f"{path}: cells.{key}", parts, spec)
+            entry = {
+                "sweep": name, "cell": key, "figure": merged.get("figure"),
+                "same_as": merged.get("same_as"),
+            }  # fmt: skip
+            if merged.get("report"):
+                index[merged["report"]] = entry
+            if merged.get("figure"):
+                index.setdefault("_figures", []).append(entry)
+    return index
