@@ -1,22 +1,24 @@
 """Regenerate docs/results.md from the committed small summary files under docs/results/data/.
 
-    python -m goflock_jax.sweeps.report [--results RESULTS] [--data docs/results/data]
-        [--out docs/results.md]
+    goflock report [--results RESULTS] [--data docs/results/data] [--sweeps sweeps]
+        [--notes docs/results-notes.md] [--out docs/results.md]
 
-With ``--results`` the sweep outputs in RESULTS/{exp1,exp2,ablation,forest,readings}/ are first
-collected into DATA (`collect`): per study its study.json, a summary.json recomputed from its
-runs.csv (so an unfinished study counts the runs it has), for the forest a per-layout
-summary (layouts.json), and each sweep's sweep.json; the main studies' figures are copied to
-docs/results/*.png. The page is then built from DATA alone (`build`): every number in it is
-computed here from those files, never typed in.
+Which cell of which sweep feeds which part of the page is read from the sweep files
+(``report = "EXPERIMENT:VARIANT"``, ``figure``, ``same_as``; see docs/sweeps.md). With
+``--results`` the sweep outputs in RESULTS/<sweep>/ are first collected into DATA (`collect`):
+per study its study.json, a summary.json recomputed from its runs.csv (so an unfinished study
+counts the runs it has), for the forest a per-layout summary (layouts.json), and each sweep's
+sweep.json; the cells with a ``figure`` have their figure copied to docs/results/FIGURE.png.
+The page is then built from DATA alone (`build`): every number in it is computed here from
+those files, never typed in. The explanations are hand-written in NOTES (docs/results-notes.md);
+the page includes its sections where they belong.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +26,8 @@ from scipy import stats
 
 from goflock_jax import metrics
 from goflock_jax.experiment import read_runs
-from goflock_jax.sweeps.readings import READINGS, SAME_AS_MAIN
+from goflock_jax.studies.sweep import report_index
 
-SWEEPS = ("exp1", "exp2", "ablation", "forest", "readings")
-TARGET_RUNS = {"exp1": 200, "exp2": 200, "ablation": 100, "forest": 200, "readings": 100}
 # The paper's Table 2 (mean ± std over 20 / 30 runs).
 PAPER_TABLE2 = {
     ("exp1", "mcguire"): {"D": (2.27, 0.14), "CS": (0.78, 0.04), "AV": (1.17, 0.10)},
@@ -44,56 +44,68 @@ LABEL = {
     "ablation-2": "(2) w2 only",
     "ablation-3": "(3) w3/w4 only",
 }
-SCENARIO = {"exp1": "wall", "exp2": "pillars", "ablation": "pillar"}
-REPORTED, REFERENCE = "depth", "known"
 # Similarity margin of "similar dispersion" (Exp. 1): the 95 % CI of GO-Flock's mean D minus
 # McGuire's must lie within ±10 % of McGuire's mean D.
 SIMILAR_MARGIN = 0.10
 
-# Hand-written explanations (keyed by a section or a cell), written after reading the
-# measured numbers; the numbers themselves are generated.
-NOTES: dict[str, str] = {
-    "status": (
-        "**State of this page.** The sweeps ran one after another, each with `--resume` "
-        "(exp2, ablation, exp1, forest, then the readings; the commands are in README.md), on "
-        "this machine, and this page was generated before all of them had finished: the "
-        "run-count table says which cells are complete; a cell marked 'not reached' is partial "
-        "(its figures count the runs it has), and the cells and sections that say 'not run' "
-        "were still queued. `python -m goflock_jax.sweeps.report --results RESULTS` after the "
-        "sweeps finish updates every number."
-    ),
-    "discussion": (
-        "*Depth perception and the Baseline.* With the known map the Baseline (eq. 5 along "
-        "p̂(i−w2), `baseline_eq5 = true`) crosses the random pillar field almost without "
-        "collision; with each drone's depth map it touches a pillar in about half of its "
-        "runs, while GO-Flock touches none (why the Baseline's voxel w2 fails it was not "
-        "inspected run by run). Under contact those flights go on and nearly all arrive, so "
-        "Table 2 averages them; over all runs the Baseline's D and CS land on the paper's "
-        "(3.20 ± 0.47, 0.74 ± 0.10), its AV stays above the paper's 0.98 m/s.\n\n"
-        "*Exp. 2's D claim depends on perception.* With depth maps GO-Flock's D is below the "
-        "Baseline's with a CI that excludes 0, but by less than a tenth of a metre, far from "
-        "the paper's 2.60 vs 3.20; with the known map the Baseline flies as one tight group "
-        "and its D is the lower one. CS and AV favour GO-Flock under both. Our GO-Flock D "
-        "stays near 3.1 m whatever the perception: the tangent waypoints split the 9 drones "
-        "around pillars (Fig. 4A's behaviour), which the paper calls occasional.\n\n"
-        "*Exp. 1.* With depth maps our McGuire reconstruction touches the wall in about four "
-        "runs in ten and a third of its flights never arrive (stuck drones the siphon does not "
-        "free before the time limit), which pulls its all-runs CS and AV well below the "
-        "paper's; GO-Flock's D is close to McGuire's (the 'similar' claim holds by our margin) "
-        "but both are near 3.3 m, above the paper's 2.3 m.\n\n"
-        "*Ablation.* Modes 1 and 3 behave as the paper says under both perceptions: mode 1 "
-        "collides in (nearly) every run, mode 3 succeeds in every run with no inter-agent "
-        "collision. Mode 2 does not 'consistently fail': it succeeds in about nine runs in ten "
-        "with depth maps and with the known map; with depth its few failures are obstacle "
-        "contacts and time-outs. The paper's explanation, cohesion drawing a split-off "
-        "subgroup into the obstacle, needs neighbour terms toward the pillar inside σs, which "
-        "eq. 5 along p̂(i−w2) removes in our mode 2; whether another reading of eq. 5 or β "
-        "changes this is what the readings rows test.\n\n"
-        "*The readings.* The readings table says, claim by claim, which of the unstated "
-        "choices move a verdict; where its cells say 'not run' the sweep had not reached them "
-        "at the deadline."
-    ),
-}
+# The hand-written sections of NOTES (docs/results-notes.md) the page includes, by their
+# "## " heading, and where: after the introduction, after Table 2, at the end.
+NOTE_STATUS = "State of this page"
+NOTE_AV = "Reading the paper's AV = 3.20 m/s for GO-Flock in Exp. 2"
+NOTE_DISCUSSION = "Where and why we differ"
+# The order of the sweeps on the page (any other sweep file follows, by name).
+PAGE_ORDER = ("exp1", "exp2", "ablation", "forest", "readings")
+# The order of the readings table's column groups, and of the claims' experiments.
+EXPERIMENTS = ("exp2", "ablation", "exp1")
+
+
+@dataclasses.dataclass(frozen=True)
+class Source:
+    """Where the page's numbers come from: DATA (the collected summaries) and the sweep files'
+    index (`sweep.report_index`: which cell feeds which entry)."""
+
+    data: Path
+    index: dict
+
+    @property
+    def sweeps(self) -> dict[str, int]:
+        """{sweep name: target runs per cell}, in PAGE_ORDER, then any other by name."""
+        return sweep_order(self.index)
+
+    def readings(self) -> list[str]:
+        """The readings study's variants, in its file's order."""
+        seen = []
+        for role, entry in self.index.items():
+            if not role.startswith("_") and entry["sweep"] == "readings":
+                variant = role.split(":", 1)[1]
+                if variant not in seen:
+                    seen.append(variant)
+        return seen
+
+
+def sweep_order(index: dict) -> dict[str, int]:
+    """The index's {sweep name: target runs per cell} in PAGE_ORDER, then the others by name."""
+    rank = {name: i for i, name in enumerate(PAGE_ORDER)}
+    names = sorted(index["_sweeps"], key=lambda n: (rank.get(n, len(rank)), n))
+    return {n: index["_sweeps"][n] for n in names}
+
+
+def read_notes(path: Path) -> dict[str, str]:
+    """{"## " heading: its text} of the hand-written notes page (empty if there is none)."""
+    if not path.exists():
+        return {}
+    notes, heading = {}, None
+    for line in path.read_text().splitlines():
+        if line.startswith("## "):
+            heading = line[3:].strip()
+            notes[heading] = []
+        elif heading is not None:
+            notes[heading].append(line)
+    # one line per paragraph, as the generated text (the notes are wrapped for editing)
+    return {
+        k: "\n\n".join(" ".join(par.split("\n")) for par in "\n".join(v).strip().split("\n\n"))
+        for k, v in notes.items()
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,10 +117,10 @@ def _study_dirs(root: Path):
     return sorted(p.parent for p in root.rglob("study.json"))
 
 
-def collect(results: Path, data: Path, figures: Path) -> list[str]:
+def collect(results: Path, data: Path, figures: Path, index: dict) -> list[str]:
     """Summaries of every study under RESULTS into DATA; returns the studies collected."""
     found = []
-    for sweep in SWEEPS:
+    for sweep in sweep_order(index):
         src = results / sweep
         if not src.is_dir():
             continue
@@ -136,11 +148,10 @@ def collect(results: Path, data: Path, figures: Path) -> list[str]:
                 (out / "layouts.json").write_text(json.dumps(layouts, indent=2) + "\n")
             found.append(f"{sweep}/{rel}")
     figures.mkdir(parents=True, exist_ok=True)
-    for name, study in (("exp1", "wall-depth"), ("exp2", "pillars-depth"),
-                        ("ablation", "pillar-depth"), ("forest", "phi2")):  # fmt: skip
-        fig = results / name / study / "figure.png"
+    for entry in index.get("_figures", []):
+        fig = results / entry["sweep"] / entry["cell"] / "figure.png"
         if fig.exists():
-            shutil.copyfile(fig, figures / f"{name}.png")
+            shutil.copyfile(fig, figures / f"{entry['figure']}.png")
     return found
 
 
@@ -158,33 +169,36 @@ def _summary(cols: dict, controller: str, keep=None) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def load(data: Path, sweep: str, study: str) -> dict | None:
+def load(src: Source, sweep: str, study: str) -> dict | None:
     """{controller: summary} of DATA/<sweep>/<study>/, with "_config" its Config; or None."""
-    d = data / sweep / study
+    d = src.data / sweep / study
     if not (d / "summary.json").exists():
         return None
     summary = json.loads((d / "summary.json").read_text())
     if not any(s.get("n_runs") for s in summary.values()):
         return None
-    summary["_config"] = json.loads((d / "study.json").read_text())["config"]
+    study = json.loads((d / "study.json").read_text())
+    summary["_config"], summary["_config_params"] = study["config"], study["params"]
     return summary
 
 
-def sweep_record(data: Path, sweep: str) -> dict:
-    path = data / sweep / "sweep.json"
+def sweep_record(src: Source, sweep: str) -> dict:
+    path = src.data / sweep / "sweep.json"
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def cell(data: Path, experiment: str, variant: str) -> dict | None:
+def cell(src: Source, experiment: str, variant: str) -> dict | None:
     """The summaries of one experiment under a variant: "reported" (the main sweep's depth
-    study), "known" (its known-map study) or a readings name."""
-    if variant == "reported":
-        return load(data, experiment, f"{SCENARIO[experiment]}-{REPORTED}")
-    if variant == "known":
-        return load(data, experiment, f"{SCENARIO[experiment]}-{REFERENCE}")
-    found = load(data, "readings", f"{variant}/{experiment}")
-    if found is None and variant in SAME_AS_MAIN:  # the same studies as the main sweeps'
-        return cell(data, experiment, SAME_AS_MAIN[variant])
+    study), "known" (its known-map study) or a readings name; the sweep files' ``report =
+    "EXPERIMENT:VARIANT"`` says which cell that is. A cell that has not run is read from its
+    ``same_as`` (an identical study of another sweep) if that has."""
+    entry = src.index.get(f"{experiment}:{variant}")
+    if entry is None:
+        return None
+    found = load(src, entry["sweep"], entry["cell"])
+    if found is None and entry["same_as"]:
+        sweep, _, key = entry["same_as"].partition("/")
+        found = load(src, sweep, key)
     return found
 
 
@@ -334,27 +348,27 @@ def _config_text(cfg: dict) -> str:
     return f"{cfg['perception']}, {cfg['collision_response']}"
 
 
-def runs_section(data: Path, lines: list[str]) -> None:
+def runs_section(src: Source, lines: list[str]) -> None:
     lines += [
         "## What was run (every cell and its run count)",
         "",
-        "Target run counts (the issue's): Exp. 1 and 2 200 per method, the ablation 100 per "
-        "mode, each readings cell 100, the forest 100 per layout and speed (200 per study). A "
-        "study below its target is one still running or stopped; `--resume` completes it.",
+        "Target run counts (each sweep file's `runs`): Exp. 1 and 2 200 per method, the "
+        "ablation 100 per mode, each readings cell 100, the forest 100 per layout and speed "
+        "(200 per study). A study below its target is one still running or stopped; `--resume` "
+        "completes it.",
         "",
         "| sweep | study | perception, collision response | runs per controller | target |",
         "|---|---|---|---|---|",
     ]
     any_found = False
-    for sweep in SWEEPS:
-        root = data / sweep
+    for sweep, target in src.sweeps.items():
+        root = src.data / sweep
         if not root.is_dir():
             continue
         for study in _study_dirs(root):
             summary = json.loads((study / "summary.json").read_text())
             cfg = json.loads((study / "study.json").read_text())["config"]
             counts = ", ".join(f"{c} {s['n_runs']}" for c, s in summary.items())
-            target = TARGET_RUNS[sweep]
             done = all(x["n_runs"] >= target for x in summary.values())
             lines.append(
                 f"| {sweep} | {study.relative_to(root)} | {_config_text(cfg)} | {counts} "
@@ -366,10 +380,10 @@ def runs_section(data: Path, lines: list[str]) -> None:
     lines.append("")
 
 
-def table2_section(data: Path, lines: list[str]) -> None:
-    rep = setting(data, "reported", "depth + contact")
-    pas = setting(data, "collision_response-pass", "depth + pass")
-    known = setting(data, "known", "known + contact")
+def table2_section(src: Source, lines: list[str]) -> None:
+    rep = setting(src, "reported", "depth + contact")
+    pas = setting(src, "collision_response-pass", "depth + pass")
+    known = setting(src, "known", "known + contact")
     lines += [
         "## Table 2: Experiments 1 and 2",
         "",
@@ -387,9 +401,9 @@ def table2_section(data: Path, lines: list[str]) -> None:
         "|---|---|---|---|---|---|---|---|",
     ]
     for exp in ("exp1", "exp2"):
-        rep = cell(data, exp, "reported")
-        pas = cell(data, exp, "collision_response-pass")
-        known = cell(data, exp, "known")
+        rep = cell(src, exp, "reported")
+        pas = cell(src, exp, "collision_response-pass")
+        known = cell(src, exp, "known")
         if rep is None:
             lines.append(f"| {exp[-1]} | — | — | — | not run yet | | | |")
             continue
@@ -421,7 +435,7 @@ def table2_section(data: Path, lines: list[str]) -> None:
             )
     lines.append("")
     for exp in ("exp1", "exp2"):
-        if (data.parent / f"{exp}.png").exists():
+        if (src.data.parent / f"{exp}.png").exists():
             lines += [f"![{exp}: run 0 of each method, reported setting](results/{exp}.png)", ""]
 
 
@@ -434,22 +448,13 @@ def _outcome(s: dict) -> str:
     )
 
 
-AV_NOTE = (
-    "**Reading the paper's AV = 3.20 m/s for GO-Flock in Exp. 2.** AV is the centroid's "
-    "displacement over the flight time, and every command is limited to φmax = 2 m/s, so AV "
-    "cannot exceed 2 m/s (√3·2 only with the per-axis reading of eq. 1, and then not along "
-    "a straight line); 3.20 cannot be matched as printed. We read it as a misprint and test "
-    "only what the text claims about it, GO-Flock's AV above Baseline's."
-)
-
-
-def ablation_section(data: Path, lines: list[str]) -> None:
+def ablation_section(src: Source, lines: list[str]) -> None:
     lines += ["## Ablation (single pillar, 6 drones, τ = 2 m, |N| = 3)", ""]
-    reported = f"{setting(data, 'reported', 'depth + contact')} (reported)"
-    known = setting(data, "known", "known + contact")
+    reported = f"{setting(src, 'reported', 'depth + contact')} (reported)"
+    known = setting(src, "known", "known + contact")
     rows = [
-        (reported, cell(data, "ablation", "reported")),
-        (known, cell(data, "ablation", "known")),
+        (reported, cell(src, "ablation", "reported")),
+        (known, cell(src, "ablation", "known")),
     ]
     if all(c is None for _, c in rows):
         lines += ["Not run yet.", ""]
@@ -480,17 +485,21 @@ def ablation_section(data: Path, lines: list[str]) -> None:
                 f"| {fmt_stat(s['min_interagent'])} |"
             )
     lines.append("")
-    if (data.parent / "ablation.png").exists():
+    if (src.data.parent / "ablation.png").exists():
         lines += ["![ablation: run 0 of each mode, reported setting](results/ablation.png)", ""]
 
 
-def forest_section(data: Path, lines: list[str]) -> dict:
+def forest_section(src: Source, lines: list[str]) -> dict:
     lines += ["## Forest (two layouts, 9 drones, GO-Flock)", ""]
     found = {}
-    for key, speed in (("phi1", 1.0), ("phi2", 2.0)):
-        path = data / "forest" / key / "layouts.json"
-        if path.exists():
-            found[speed] = (json.loads(path.read_text()), load(data, "forest", key))
+    for role in ("forest:phi1", "forest:phi2"):
+        entry = src.index.get(role)
+        path = src.data / entry["sweep"] / entry["cell"] / "layouts.json" if entry else None
+        if path is not None and path.exists():
+            whole = load(src, entry["sweep"], entry["cell"])
+            if whole is None:
+                continue
+            found[float(whole["_config_params"]["phi_max"])] = (json.loads(path.read_text()), whole)
     if not found:
         lines += ["Not re-run with this version yet.", ""]
         return {}
@@ -520,24 +529,24 @@ def forest_section(data: Path, lines: list[str]) -> dict:
             )
         out[speed] = whole["goflock"]
     lines.append("")
-    if (data.parent / "forest.png").exists():
+    if (src.data.parent / "forest.png").exists():
         lines += ["![forest, φmax = 2 m/s: run 0](results/forest.png)", ""]
     return out
 
 
-def setting(data: Path, variant: str, default: str) -> str:
+def setting(src: Source, variant: str, default: str) -> str:
     """ "perception + collision response" as the variant's studies ran (the first found)."""
     for exp in ("exp2", "exp1", "ablation"):
-        c = cell(data, exp, variant)
+        c = cell(src, exp, variant)
         if c:
             return _config_text(c["_config"]).replace(", ", " + ")
     return default
 
 
-def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
+def claims_section(src: Source, forest: dict, lines: list[str]) -> None:
     lines += ["## The paper's claims, as measured", "", CLAIM_RULES, ""]
-    rep = setting(data, "reported", "depth + contact")
-    known = setting(data, "known", "known + contact")
+    rep = setting(src, "reported", "depth + contact")
+    known = setting(src, "known", "known + contact")
     lines += [
         f"| claim | {rep}, all runs (headline) | {rep}, successful runs | {known}, all runs |",
         "|---|---|---|---|",
@@ -545,7 +554,7 @@ def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
     for _key, exp, text, test in CLAIMS:
         cells = []
         for variant, over in (("reported", "all"), ("reported", "success"), ("known", "all")):
-            c = cell(data, exp, variant)
+            c = cell(src, exp, variant)
             ok, numbers = test(c, over) if c else (None, "")
             cells.append(f"{verdict(ok)} {numbers}".strip())
         lines.append(f"| {text} | " + " | ".join(cells) + " |")
@@ -562,7 +571,7 @@ def claims_section(data: Path, forest: dict, lines: list[str]) -> None:
     lines.append("")
 
 
-def readings_section(data: Path, lines: list[str]) -> None:
+def readings_section(src: Source, lines: list[str]) -> None:
     lines += [
         "## Which readings the conclusions depend on (`readings` sweep)",
         "",
@@ -570,7 +579,7 @@ def readings_section(data: Path, lines: list[str]) -> None:
         "perception, contact, eq. 5 gated on |p_{i−w2}| < σs over both sides, eq. 1's norm "
         "clamp, β = 0.3 m, planar 3×3 start); every cell is the claim's verdict by the rules "
         "above with its numbers (difference [95 % CI] over all runs), n the runs per "
-        "controller. `python -m goflock_jax.sweeps.readings --out DIR`. The default and "
+        "controller. `goflock sweep sweeps/readings.toml`. The default and "
         "known-map rows are the main sweeps' studies where the readings sweep did not run them "
         "(the same seeds and settings, so the same flights).",
         "",
@@ -582,15 +591,15 @@ def readings_section(data: Path, lines: list[str]) -> None:
         "|---|---|" + "---|" * len(CLAIMS),
     ]
     any_found = False
-    for reading in READINGS:
+    for reading in src.readings():
         cells, counts = [], []
-        for exp in ("exp2", "ablation", "exp1"):
-            c = cell(data, exp, reading)
+        for exp in EXPERIMENTS:
+            c = cell(src, exp, reading)
             counts.append(
                 str(min(s["n_runs"] for k, s in c.items() if not k.startswith("_"))) if c else "—"
             )
         for _key, exp, _text, test in CLAIMS:
-            c = cell(data, exp, reading)
+            c = cell(src, exp, reading)
             ok, numbers = test(c, "all") if c else (None, "")
             cells.append(f"{verdict(ok)} {numbers}".strip())
         if any(n != "—" for n in counts):
@@ -602,11 +611,12 @@ def readings_section(data: Path, lines: list[str]) -> None:
     lines.append("")
 
 
-def commands_section(data: Path, lines: list[str]) -> None:
+def commands_section(src: Source, lines: list[str]) -> None:
     lines += [
         "## Regenerating everything",
         "",
-        "Each sweep is one seeded, resumable command (`--resume` continues an interrupted one; "
+        "Each sweep is one seeded, resumable command, `goflock sweep sweeps/NAME.toml` "
+        "(docs/sweeps.md; `--resume` continues an interrupted one; "
         "`--runs N` changes the size, `--set FIELD=VALUE` any Params/Config field). Wall times "
         "from each sweep's `sweep.json` (summed over resumed sessions), measured on a 2-core "
         "machine shared with other work:",
@@ -614,10 +624,10 @@ def commands_section(data: Path, lines: list[str]) -> None:
         "| sweep | command | finished studies | wall time | machine |",
         "|---|---|---|---|---|",
     ]
-    for name in SWEEPS:
-        rec = sweep_record(data, name)
+    for name in src.sweeps:
+        rec = sweep_record(src, name)
         if not rec:
-            lines.append(f"| {name} | `python -m goflock_jax.sweeps.{name} --out ...` "
+            lines.append(f"| {name} | `goflock sweep sweeps/{name}.toml` "
                          "| not run with this version | | |")  # fmt: skip
             continue
         mach = rec.get("machine", {})
@@ -629,20 +639,21 @@ def commands_section(data: Path, lines: list[str]) -> None:
         )
     lines += [
         "",
-        "Then `python -m goflock_jax.sweeps.report --results RESULTS` collects the summaries "
+        "Then `goflock report --results RESULTS` collects the summaries "
         "into docs/results/data/ and rewrites this page (`--data` alone rebuilds it from the "
         "committed summaries).",
         "",
     ]
 
 
-def build(data: Path) -> str:
+def build(src: Source, notes: dict[str, str]) -> str:
     lines = [
         "# Results: the paper's experiments, reproduced at scale",
         "",
-        "Generated by `python -m goflock_jax.sweeps.report` from the summary files in "
-        "`docs/results/data/`; do not edit by hand (explanations live in `goflock_jax/sweeps/"
-        "report.py`, `NOTES`). Controllers: `goflock_jax/controllers.py`. Point-mass "
+        "Generated by `goflock report` from the summary files in `docs/results/data/` and "
+        "the sweep files in `sweeps/`; do not edit by hand (the explanations are hand-written "
+        "in `docs/results-notes.md`, which this page includes). Controllers: "
+        "`goflock_jax/controllers.py`. Point-mass "
         "dynamics, paper gains (φn = 6, φg = 6, φo = 12, τ = 3, σs = 1.5, β = 0.3, |N| = 3, "
         "δ = 0.5, φmax = 2), 30 Hz navigation, 5 Hz perception, 90 s time limit; eq. 5 gated "
         "on the agent's distance to its nearest obstacle, |p_{i−w2}| < σs (the text's "
@@ -651,36 +662,33 @@ def build(data: Path) -> str:
         "on seed 0 (controllers.py), so no evaluated world was seen while tuning.",
         "",
     ]
-    if NOTES.get("status"):
-        lines += [NOTES["status"], ""]
-    runs_section(data, lines)
-    claims_section(data, forest_section(data, []), lines)
-    table2_section(data, lines)
-    lines += [AV_NOTE, ""]
-    ablation_section(data, lines)
-    readings_section(data, lines)
-    forest_section(data, lines)
-    if NOTES.get("discussion"):
-        lines += ["## Where and why we differ", "", NOTES["discussion"], ""]
-    commands_section(data, lines)
+    if notes.get(NOTE_STATUS):
+        lines += [f"**{NOTE_STATUS}.** " + notes[NOTE_STATUS], ""]
+    runs_section(src, lines)
+    claims_section(src, forest_section(src, []), lines)
+    table2_section(src, lines)
+    if notes.get(NOTE_AV):
+        lines += [f"**{NOTE_AV}.** " + notes[NOTE_AV], ""]
+    ablation_section(src, lines)
+    readings_section(src, lines)
+    forest_section(src, lines)
+    if notes.get(NOTE_DISCUSSION):
+        lines += [f"## {NOTE_DISCUSSION}", "", notes[NOTE_DISCUSSION], ""]
+    commands_section(src, lines)
     return "\n".join(lines).rstrip() + "\n"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--results", default=None, help="collect the sweep outputs from here first")
-    p.add_argument("--data", default="docs/results/data", help="the committed summaries")
-    p.add_argument("--out", default="docs/results.md")
-    args = p.parse_args(argv)
-    data, out = Path(args.data), Path(args.out)
-    if args.results:
-        found = collect(Path(args.results), data, data.parent)
+def write(results, data, sweeps, notes, out) -> int:
+    """`goflock report`: collect RESULTS (if given) into DATA, then write OUT from DATA, the
+    sweep files in SWEEPS and the hand-written NOTES."""
+    data, out, sweeps = Path(data), Path(out), Path(sweeps)
+    if not list(sweeps.glob("*.toml")):
+        raise ValueError(f"--sweeps {sweeps}: no sweep files (*.toml) there")
+    index = report_index(sweeps)
+    if results:
+        found = collect(Path(results), data, data.parent, index)
         print(f"collected {len(found)} studies into {data}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(build(data))
+    out.write_text(build(Source(data, index), read_notes(Path(notes))))
     print(f"wrote {out}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
