@@ -1,103 +1,196 @@
-"""The sweeps on tiny sizes: the settings each fixes, outputs, resume, and the results page."""
+"""The study files in sweeps/: each defines the paper's studies as the Python sweeps did, bad
+files are clear errors, outputs, resume, and the results page."""
 
 import csv
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from goflock_jax import metrics
-from goflock_jax.params import params_to_dict
-from goflock_jax.sweeps import ablation, common, exp1, exp2, forest, readings, report
+from goflock_jax import cli, metrics
+from goflock_jax import world as world_lib
+from goflock_jax.params import Config, make_params, params_to_dict
+from goflock_jax.studies import report
+from goflock_jax.studies.sweep import load_sweep
+
+SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
+
+# The studies as the Python sweep modules defined them before they became files (written out by
+# hand from goflock_jax/sweeps/{common,exp1,exp2,ablation,forest,readings}.py at 109b014):
+# the experiment's scenario, controllers, drones and fixed settings...
+EXPERIMENT = {
+    "exp1": ("wall", ("mcguire", "goflock"), 9, {}, {}),
+    "exp2": ("pillars", ("baseline", "goflock"), 9, {"phi_max": 2.0}, {}),
+    "ablation": ("pillar", ("ablation-1", "ablation-2", "ablation-3"), 6, {"tau": 2.0},
+                 {"n_neighbours": 3}),
+}  # fmt: skip
+REPORTED = {"perception": "depth", "collision_response": "contact"}
+READINGS = {  # reading -> (params, config) changed from the reported setting
+    "default": ({}, {}),
+    "collision_response-pass": ({}, {"collision_response": "pass"}),
+    "eq5_gate-either": ({}, {"eq5_gate": "either"}),
+    "eq5_sides-obstacle-ward": ({}, {"eq5_sides": "obstacle-ward"}),
+    "collision_response-stop": ({}, {"collision_response": "stop"}),
+    "eq1_scaling-axis": ({}, {"eq1_scaling": "axis"}),
+    "beta-0.1": ({"beta": 0.1}, {}),
+    "beta-0.6": ({"beta": 0.6}, {}),
+    "start_formation-cluster3d": ({}, {"start_formation": "cluster3d"}),
+    "perception-known": ({}, {"perception": "known"}),
+}
 
 
-def args_of(module, argv, runs):
-    if module is forest:
-        p = common.parser("test", runs=runs)
-        p.add_argument("--perception", default="depth")
-    elif module is readings:
-        p = common.parser("test", runs=runs, seed=common.EVALUATION_SEED)
-        p.add_argument("--readings", default=None)
-        p.add_argument("--experiments", default=None)
-    else:
-        p = common.experiment_parser("test", runs=runs)
-    return p.parse_args(argv)
+def _main_cells(experiment, runs):
+    scenario, ctrls, agents, params, cfg = EXPERIMENT[experiment]
+    return {
+        f"{scenario}-{p}": (scenario, ctrls, agents, runs, 1, params,
+                            {**cfg, "perception": p, "collision_response": "contact"})
+        for p in ("depth", "known")
+    }  # fmt: skip
 
 
-def test_each_sweep_fixes_the_papers_settings(tmp_path):
-    out = ["--out", str(tmp_path)]
-    s1 = exp1.studies(args_of(exp1, out, 200))
-    assert list(s1) == ["wall-depth", "wall-known"]
-    for perception, s in zip(("depth", "known"), s1.values(), strict=True):
-        assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed) == (
-            "wall", ("mcguire", "goflock"), 9, 200, common.EVALUATION_SEED)  # fmt: skip
-        assert s.cfg.perception == perception
-        assert s.cfg.collision_response == "contact"
-    assert common.EVALUATION_SEED != common.TUNING_SEED
-    s2 = exp2.studies(args_of(exp2, out, 200))["pillars-depth"]
-    assert (s2.scenario, s2.controllers, s2.n_agents) == ("pillars", ("baseline", "goflock"), 9)
-    assert float(s2.params.phi_max) == 2.0 and s2.cfg.perception == "depth"
-    sa = ablation.studies(args_of(ablation, out, 100))["pillar-depth"]
-    assert (sa.scenario, sa.n_agents, sa.cfg.n_neighbours, float(sa.params.tau)) == (
-        "pillar", 6, 3, 2.0)  # fmt: skip
-    assert sa.controllers == ("ablation-1", "ablation-2", "ablation-3") and sa.runs == 100
-    fs = forest.studies(args_of(forest, ["--out", str(tmp_path), "--perception", "known"], 100))
-    assert [float(s.params.phi_max) for s in fs.values()] == [1.0, 2.0]
-    assert all(s.runs == 200 and s.scenario == "forest" and s.n_agents == 9 for s in fs.values())
-    # --set, --perception and --controllers pass through; bad values are clear errors.
-    argv = out + ["--set", "t_max=5", "--controllers", "goflock", "--perception", "known"]
-    s = exp2.studies(args_of(exp2, argv, 2))
-    assert list(s) == ["pillars-known"]
-    assert s["pillars-known"].cfg.t_max == 5.0 and s["pillars-known"].controllers == ("goflock",)
-    with pytest.raises(ValueError, match="this sweep runs"):
-        exp1.studies(args_of(exp1, out + ["--controllers", "baseline"], 2))
-    with pytest.raises(ValueError, match="unknown field"):
-        exp1.studies(args_of(exp1, out + ["--set", "nope=1"], 2))
-    with pytest.raises(ValueError, match="--perception"):
-        exp1.studies(args_of(exp1, out + ["--perception", "sonar"], 2))
+# ...and per sweep: {cell: (scenario, controllers, agents, runs, seed, params, config)}, in run
+# order. The forest's cells were 2 x --runs flights (two layouts); the file's runs are per cell.
+EXPECTED = {
+    "exp1": _main_cells("exp1", 200),
+    "exp2": _main_cells("exp2", 200),
+    "ablation": _main_cells("ablation", 100),
+    "forest": {
+        f"phi{v}": ("forest", ("goflock",), 9, 200, 0, {"phi_max": float(v)},
+                    {"perception": "depth", "collision_response": "stop"})
+        for v in (1, 2)
+    },
+    "readings": {
+        f"{r}/{e}": (EXPERIMENT[e][0], EXPERIMENT[e][1], EXPERIMENT[e][2], 100, 1,
+                     {**EXPERIMENT[e][3], **READINGS[r][0]},
+                     {**EXPERIMENT[e][4], **REPORTED, **READINGS[r][1]})
+        for r in READINGS for e in ("exp2", "ablation", "exp1")
+    },
+}  # fmt: skip
 
 
-def test_readings_change_one_factor_at_a_time(tmp_path):
-    """Every reading's studies equal the default's but for the one field it names."""
-    argv = ["--out", str(tmp_path)]
-    st = readings.studies(args_of(readings, argv, 100))
-    default = {k.split("/")[1]: v for k, v in st.items() if k.startswith("default/")}
-    assert list(default) == ["exp2", "ablation", "exp1"]
-    assert default["exp2"].cfg.perception == "depth"
-    changed = {
-        "eq5_gate-either": ("cfg", "eq5_gate", "either"),
-        "eq5_sides-obstacle-ward": ("cfg", "eq5_sides", "obstacle-ward"),
-        "eq1_scaling-axis": ("cfg", "eq1_scaling", "axis"),
-        "beta-0.1": ("params", "beta", 0.1),
-        "beta-0.6": ("params", "beta", 0.6),
-        "start_formation-cluster3d": ("cfg", "start_formation", "cluster3d"),
-        "collision_response-stop": ("cfg", "collision_response", "stop"),
-        "collision_response-pass": ("cfg", "collision_response", "pass"),
-        "perception-known": ("cfg", "perception", "known"),
-    }
-    assert set(changed) | {"default"} == set(readings.READINGS)
-    for key, study in st.items():
-        reading, experiment = key.split("/")
-        ref = default[experiment]
-        assert (study.scenario, study.controllers, study.runs, study.seed) == (
-            ref.scenario, ref.controllers, 100, common.EVALUATION_SEED)  # fmt: skip
-        if reading == "default":
-            continue
-        where, field, value = changed[reading]
-        mine = dataclasses.asdict(study.cfg) | params_to_dict(study.params)
-        theirs = dataclasses.asdict(ref.cfg) | params_to_dict(ref.params)
-        assert mine[field] == pytest.approx(value) and theirs[field] != mine[field]
-        assert {k for k in mine if mine[k] != theirs[k]} == {field}, reading
-    with pytest.raises(ValueError, match="--readings"):
-        readings.studies(args_of(readings, ["--out", "x", "--readings", "nope"], 2))
+@pytest.mark.parametrize("name", list(EXPECTED))
+def test_each_sweep_file_defines_the_studies_the_python_sweeps_did(name):
+    sweep = load_sweep(SWEEPS / f"{name}.toml")
+    assert sweep.name == name
+    assert list(sweep.cells) == list(EXPECTED[name])
+    defaults_cfg, defaults_params = dataclasses.asdict(Config()), params_to_dict(make_params())
+    for key, cell in sweep.cells.items():
+        scenario, ctrls, agents, runs, seed, params, cfg = EXPECTED[name][key]
+        s = cell.study
+        assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed, s.world_files) == (
+            scenario, ctrls, agents, runs, seed, ())  # fmt: skip
+        assert s.chunk == 16
+        want_cfg = {**defaults_cfg, **cfg, "grid_shape": world_lib.SCENARIO_GRID[scenario]}
+        assert dataclasses.asdict(s.cfg) == want_cfg, key
+        assert params_to_dict(s.params) == pytest.approx({**defaults_params, **params}), key
 
 
-def test_forest_unknown_perception_says_what_to_do(tmp_path, capsys):
-    argv = ["--out", str(tmp_path), "--runs", "1", "--perception", "sonar"]
-    assert common.main_guard(forest.main, argv) == 2
-    assert "--perception 'sonar'" in capsys.readouterr().err
+def test_each_main_cell_feeds_the_report():
+    """Every reported / known / readings / forest entry of the page is some cell's."""
+    from goflock_jax.studies.sweep import report_index
+
+    index = report_index(SWEEPS)
+    for exp, scenario in (("exp1", "wall"), ("exp2", "pillars"), ("ablation", "pillar")):
+        assert index[f"{exp}:reported"]["cell"] == f"{scenario}-depth"
+        assert index[f"{exp}:known"]["cell"] == f"{scenario}-known"
+        assert index[f"{exp}:default"]["same_as"] == f"{exp}/{scenario}-depth"
+        assert index[f"{exp}:perception-known"]["same_as"] == f"{exp}/{scenario}-known"
+        for reading in READINGS:
+            assert index[f"{exp}:{reading}"]["cell"] == f"{reading}/{exp}"
+    assert [e["figure"] for e in index["_figures"]] == ["ablation", "exp1", "exp2", "forest"]
+    assert index["_sweeps"] == {"ablation": 100, "exp1": 200, "exp2": 200, "forest": 200,
+                                "readings": 100}  # fmt: skip
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "study.toml"
+    path.write_text(text)
+    return path
+
+
+GOOD = """
+name = "mine"
+runs = 3
+seed = 7
+[parts.base]
+scenario = "pillar"
+controllers = ["goflock"]
+agents = 4
+settings = { tau = 2.0, collision_response = "contact" }
+[cells.a]
+parts = ["base"]
+settings = { perception = "known", camera.width = 24 }
+[cells.b]
+parts = ["base"]
+runs = 5
+settings = { collision_response = "pass" }
+"""
+
+
+def test_a_new_study_is_a_new_file(tmp_path):
+    """Parts merge in order, settings field by field; --runs, --set, --cells, --controllers."""
+    sweep = load_sweep(_write(tmp_path, GOOD))
+    a, b = sweep.cells["a"].study, sweep.cells["b"].study
+    assert (sweep.name, a.runs, b.runs, a.seed, a.n_agents, a.scenario) == (
+        "mine", 3, 5, 7, 4, "pillar")  # fmt: skip
+    assert (a.cfg.collision_response, b.cfg.collision_response) == ("contact", "pass")
+    assert a.cfg.perception == "known" and a.cfg.camera.width == 24
+    assert float(a.params.tau) == 2.0 == float(b.params.tau)
+    sweep = load_sweep(_write(tmp_path, GOOD), runs=2, sets=["t_max=5"], cells="b",
+                       controllers="goflock")  # fmt: skip
+    assert list(sweep.cells) == ["b"]
+    assert sweep.cells["b"].study.runs == 2 and sweep.cells["b"].study.cfg.t_max == 5.0
+
+
+def test_a_sweep_file_with_worlds(tmp_path, world_file):
+    text = GOOD.replace('scenario = "pillar"', f'worlds = ["{world_file}"]').replace(
+        "agents = 4\n", ""
+    )
+    study = load_sweep(_write(tmp_path, text)).cells["a"].study
+    assert study.scenario is None and study.world_files == (str(world_file),)
+    assert study.cfg.grid_shape == world_lib.grid_shape_for_bounds(
+        world_lib.load_world(world_file).bounds, study.cfg.grid_cell
+    )
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("runs = 3", "runz = 3"), r"unknown key 'runz'; allowed: \['name'"),
+        (("agents = 4", "agent = 4"), r"parts.base: unknown key 'agent'"),
+        (('scenario = "pillar"', 'scenario = "moon"'), r"scenario = 'moon'; allowed: \["),
+        (('["goflock"]', '["goflok"]'), r"controllers = \['goflok'\]; allowed"),
+        (("tau = 2.0", "taux = 2.0"), r"cells.a: settings: unknown field 'taux'"),
+        (("tau = 2.0", "tau = -1.0"), r"cells.a: Params.tau = -1.0 is outside"),
+        (('perception = "known"', 'perception = "sonar"'), r"cells.a: .*perception.*sonar"),
+        (('parts = ["base"]\nsettings = { perception', 'parts = ["bas"]\nsettings = { perception'),
+         r"cells.a: parts: unknown part 'bas'; defined: \['base'\]"),
+        (("runs = 3", 'runs = "3"'), r"runs = '3' must be an integer"),
+        (("runs = 3", "runs = 0"), r"runs = 0 must be an integer >= 1"),
+        (("agents = 4", "agents = 1"), r"cells.a: .*n_neighbours"),
+    ],
+)  # fmt: skip
+def test_bad_sweep_files_are_clear_errors(tmp_path, change, message):
+    path = _write(tmp_path, GOOD.replace(*change, 1))
+    with pytest.raises(ValueError, match=message) as err:
+        load_sweep(path)
+    assert str(path) in str(err.value)
+
+
+def test_bad_options_are_clear_errors(tmp_path, capsys):
+    path = _write(tmp_path, GOOD)
+    with pytest.raises(ValueError, match="--cells 'z'"):
+        load_sweep(path, cells="z")
+    with pytest.raises(ValueError, match="this cell runs"):
+        load_sweep(path, controllers="baseline")
+    with pytest.raises(ValueError, match="unknown field 'nope'"):
+        load_sweep(path, sets=["nope=1"])
+    assert cli.main(["sweep", str(tmp_path / "none.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def _rows(path):
@@ -105,13 +198,12 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-TINY = ["--runs", "2", "--set", "t_max=2", "--quiet", "--perception", "known"]
-
-
-def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
+def test_sweep_writes_outputs_resumes_and_reports(tmp_path):
     out = tmp_path / "ablation"
-    argv = ["--out", str(out), "--controllers", "ablation-3", *TINY]
-    ablation.main(argv)
+    argv = ["sweep", str(SWEEPS / "ablation.toml"), "--out", str(out), "--cells", "pillar-known",
+            "--controllers", "ablation-3", "--runs", "2", "--set", "t_max=2",
+            "--quiet"]  # fmt: skip
+    assert cli.main(argv) == 0
     study = out / "pillar-known"
     for name in ("runs.csv", "summary.json", "figure.png", "study.json"):
         assert (study / name).exists(), name
@@ -119,36 +211,49 @@ def test_ablation_writes_outputs_resumes_and_reports(tmp_path):
     assert [r["run"] for r in rows] == ["0", "1"]
     record = json.loads((out / "sweep.json").read_text())
     assert record["wall_s"]["pillar-known"] > 0 and record["machine"]["cpu_count"] >= 1
-    assert record["finished"] == ["pillar-known"]
+    assert record["finished"] == ["pillar-known"] and record["command"].startswith("goflock sweep")
     # Interrupted after the first run: --resume runs only the missing one, same result.
     with (study / "runs.csv").open() as f:
         lines = f.readlines()
     (study / "runs.csv").write_text("".join(lines[:2]))
-    ablation.main(argv + ["--resume"])
-    again = _rows(study / "runs.csv")
-    assert again == rows
+    assert cli.main(argv + ["--resume"]) == 0
+    assert _rows(study / "runs.csv") == rows
     assert (
         json.loads((out / "sweep.json").read_text())["wall_s"]["pillar-known"]
         > record["wall_s"]["pillar-known"]
     )  # summed over sessions
     # --resume with more runs extends the study; the runs already there stay as they were.
     argv3 = [a if a != "2" else "3" for a in argv]
-    ablation.main(argv3 + ["--resume"])
+    assert cli.main(argv3 + ["--resume"]) == 0
     extended = _rows(study / "runs.csv")
     assert [r["run"] for r in extended] == ["0", "1", "2"] and extended[:2] == rows
-    # The results page: collected into small files, then built from them alone.
+    # The results page: collected into small files, then built from them alone; the notes
+    # page's sections are included.
     data = tmp_path / "docs" / "results" / "data"
-    page = tmp_path / "docs" / "results.md"
-    assert report.main(["--results", str(tmp_path), "--data", str(data), "--out", str(page)]) == 0
+    page, notes = tmp_path / "docs" / "results.md", tmp_path / "notes.md"
+    notes.write_text("# notes\n\n## Where and why we differ\n\nBecause\nof this.\n")
+    argv = ["report", "--results", str(tmp_path), "--data", str(data), "--out", str(page),
+            "--sweeps", str(SWEEPS), "--notes", str(notes)]  # fmt: skip
+    assert cli.main(argv) == 0
     summary = json.loads((data / "ablation" / "pillar-known" / "summary.json").read_text())
     assert summary["ablation-3"]["n_runs"] == 3 and "all_runs" in summary["ablation-3"]
     assert not (data / "ablation" / "pillar-known" / "runs.csv").exists()  # no raw runs
     text = page.read_text()
     assert "w3/w4 only" in text and "3.20" in text and "not run" in text
     assert "| ablation | pillar-known |" in text and "ablation-3 3" in text
+    assert "## Where and why we differ\n\nBecause of this.\n" in text
+    assert "State of this page" not in text  # a section the notes do not have is left out
     shutil.rmtree(tmp_path / "ablation")  # rebuilt from the committed summaries alone
-    assert report.main(["--data", str(data), "--out", str(page)]) == 0
+    assert cli.main(argv[:1] + argv[3:]) == 0
     assert page.read_text() == text
+
+
+def test_report_of_the_committed_data_is_the_committed_page(tmp_path):
+    """docs/results.md is what `goflock report` makes of docs/results/data and the notes."""
+    root = SWEEPS.parent
+    out = tmp_path / "results.md"
+    report.write(None, root / "docs/results/data", SWEEPS, root / "docs/results-notes.md", out)
+    assert out.read_text() == (root / "docs/results.md").read_text()
 
 
 def test_report_statistics_against_scipy():
@@ -175,17 +280,15 @@ def test_report_statistics_against_scipy():
 
 
 @pytest.mark.slow
-def test_exp1_exp2_readings_and_forest_tiny(tmp_path):
-    summaries = exp1.main(["--out", str(tmp_path / "exp1"), *TINY])
-    assert summaries["wall-known"]["mcguire"]["n_runs"] == 2
-    assert len(_rows(tmp_path / "exp1" / "wall-known" / "runs.csv")) == 4
-    exp2.main(["--out", str(tmp_path / "exp2"), *TINY])
-    assert len(_rows(tmp_path / "exp2" / "pillars-known" / "runs.csv")) == 4
-    forest.main(["--out", str(tmp_path / "forest"), "--perception", "known", *TINY[:5]])
-    for key in ("phi1", "phi2"):
-        assert len(_rows(tmp_path / "forest" / key / "runs.csv")) == 4
-    argv = ["--out", str(tmp_path / "readings"), *TINY[:5], "--experiments", "ablation",
-            "--readings", "perception-known,collision_response-pass"]  # fmt: skip
-    readings.main(argv)
-    for reading in ("perception-known", "collision_response-pass"):
-        assert len(_rows(tmp_path / "readings" / reading / "ablation" / "runs.csv")) == 6
+def test_exp1_sweep_file_runs(tmp_path):
+    """`goflock sweep sweeps/exp1.toml --runs 2`: both cells, full flights, as the file says."""
+    out = tmp_path / "exp1"
+    assert cli.main(["sweep", str(SWEEPS / "exp1.toml"), "--runs", "2", "--out", str(out),
+                     "--quiet"]) == 0  # fmt: skip
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["finished"] == ["wall-depth", "wall-known"]
+    for cell in ("wall-depth", "wall-known"):
+        rows = _rows(out / cell / "runs.csv")
+        assert [(r["controller"], r["run"]) for r in rows] == [
+            ("mcguire", "0"), ("mcguire", "1"), ("goflock", "0"), ("goflock", "1")]  # fmt: skip
+        assert json.loads((out / cell / "study.json").read_text())["config"]["t_max"] == 90.0

@@ -36,6 +36,7 @@ from goflock_jax.params import (
     validate_config,
 )
 
+KIND = {str: "a string", int: "an integer", list: "a list", dict: "a table"}
 DEFAULT_CHUNK = 16  # scenarios per compiled batch (at most a cell's runs)
 
 # The keys of a sweep file and of its cells, with their types (the text says what each is).
@@ -93,7 +94,7 @@ def _check_keys(where: str, table: dict, allowed: dict) -> None:
         ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
         if not ok:
             raise ValueError(
-                f"{where}: {key} = {value!r} must be a {kind.__name__} ({allowed[key][1]})"
+                f"{where}: {key} = {value!r} must be {KIND[kind]} ({allowed[key][1]})"
             )
         if kind is list and not all(isinstance(x, str) for x in value):
             raise ValueError(f"{where}: {key} = {value!r} must be a list of strings")
