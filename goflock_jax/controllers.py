@@ -49,8 +49,8 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
       4: 6/8, 0.84, 1.39; 8: 4/8, 0.86, 1.44. A stronger siphon drags stuck agents into the
       wall corner (the paper's Fig. 4D failure), so we keep the largest gain whose tuning runs
       all succeed: 1 m/s (``Config.siphon_gain`` default). Those tuning worlds are study seed
-      0 (``sweeps.common.TUNING_SEED``); every reported sweep is evaluated on study seed 1
-      (``EVALUATION_SEED``), whose worlds SeedSequence([1, run]) were not seen while tuning.
+      0; every reported sweep is evaluated on study seed 1 (``seed = 1`` in sweeps/*.toml),
+      whose worlds SeedSequence([1, run]) were not seen while tuning.
 
 ``ablation-1`` / ``ablation-2`` / ``ablation-3`` (paper, Obstacle Avoidance Ablation Study)
     GO-Flock's perception (w1 from the planner) with obstacle avoidance reduced:

@@ -1260,7 +1260,7 @@ def pillars(
     the field) with bounding circles at least 2.5 m apart (so every edge-to-edge gap is
     >= 2.5 m). We read "~3 m apart" as the gap to the nearest neighbour, the space a drone
     flies through, being about 3 m: measured over seeds 0-99 (docs/results/pillars_gaps.md,
-    `python -m goflock_jax.sweeps.pillars_gaps`), 32-40 obstacles (median 35), exact
+    `python -m goflock_jax.studies.pillars_gaps`), 32-40 obstacles (median 35), exact
     nearest-neighbour edge-to-edge gaps 2.50-5.41 m, median 2.87 m, mean 2.98 m, 89 % in
     2.5-3.5 m. layout "lattice": the jittered hexagonal lattice of earlier versions (5.2 m
     spacing, ±0.5 m jitter, random phase; docs/results/pillars_gaps_lattice.md).

@@ -771,7 +771,7 @@ def test_pillars_gap_statistics():
 
 def test_pillars_gaps_script_agrees_with_dense_outlines():
     """The documented gap table's exact 2D gaps equal the dense-outline gaps (to 1 cm)."""
-    from goflock_jax.sweeps import pillars_gaps
+    from goflock_jax.studies import pillars_gaps
 
     for seed, layout in ((0, "random"), (1, "lattice")):
         w = W.pillars(seed, layout=layout)

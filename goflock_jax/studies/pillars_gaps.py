@@ -1,6 +1,6 @@
 """Gap distribution of Experiment 2's pillar field (world.pillars), exact in 2D.
 
-    python -m goflock_jax.sweeps.pillars_gaps [--seeds N] [--layout random|lattice]
+    python -m goflock_jax.studies.pillars_gaps [--seeds N] [--layout random|lattice]
         [--out docs/results/pillars_gaps.md]
 
 For each seed: the obstacle count and every obstacle's nearest-neighbour gap, the exact
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     q = np.percentile(g, [0, 5, 25, 50, 75, 95, 100])
     bins = np.arange(2.0, max(6.0, math.ceil(g.max() * 4) / 4) + 0.25, 0.25)
     hist, _ = np.histogram(g, bins)
-    cmd = f"python -m goflock_jax.sweeps.pillars_gaps --seeds {args.seeds} --layout {args.layout}"
+    cmd = f"python -m goflock_jax.studies.pillars_gaps --seeds {args.seeds} --layout {args.layout}"
     lines = [
         f"# Experiment 2 pillar field ({args.layout} layout): gap distribution",
         "",

@@ -93,9 +93,7 @@ def _check_keys(where: str, table: dict, allowed: dict) -> None:
         kind = allowed[key][0]
         ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
         if not ok:
-            raise ValueError(
-                f"{where}: {key} = {value!r} must be {KIND[kind]} ({allowed[key][1]})"
-            )
+            raise ValueError(f"{where}: {key} = {value!r} must be {KIND[kind]} ({allowed[key][1]})")
         if kind is list and not all(isinstance(x, str) for x in value):
             raise ValueError(f"{where}: {key} = {value!r} must be a list of strings")
         if kind is int and value < 1 and key != "seed":
