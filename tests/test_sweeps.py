@@ -292,3 +292,23 @@ def test_exp1_sweep_file_runs(tmp_path):
         assert [(r["controller"], r["run"]) for r in rows] == [
             ("mcguire", "0"), ("mcguire", "1"), ("goflock", "0"), ("goflock", "1")]  # fmt: skip
         assert json.loads((out / cell / "study.json").read_text())["config"]["t_max"] == 90.0
+
+
+def test_the_documented_example_is_a_valid_sweep_file(tmp_path, world_file):
+    """docs/sweeps.md's complete example loads (with its world and gains files in place)."""
+    doc = (SWEEPS.parent / "docs" / "sweeps.md").read_text()
+    example = doc.split("```toml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "sweeps").mkdir()
+    (tmp_path / "worlds").mkdir()
+    (tmp_path / "docs" / "tuned").mkdir(parents=True)
+    shutil.copyfile(world_file, tmp_path / "worlds" / "hall.json")
+    gains = SWEEPS.parent / "docs" / "tuned" / "pillars-grad.json"
+    shutil.copyfile(gains, tmp_path / "docs" / "tuned" / "pillars-grad.json")
+    (tmp_path / "sweeps" / "windy.toml").write_text(example)
+    sweep = load_sweep(tmp_path / "sweeps" / "windy.toml")
+    assert sweep.name == "windy-pillars" and list(sweep.cells) == ["calm", "noisy", "my-worlds"]
+    noisy = sweep.cells["noisy"].study
+    assert noisy.cfg.camera.width == 96 and noisy.cfg.perception == "depth"
+    assert noisy.controllers == ("baseline", "goflock") and noisy.runs == 50
+    mine = sweep.cells["my-worlds"].study
+    assert mine.runs == 10 and mine.scenario is None and len(mine.world_files) == 1
