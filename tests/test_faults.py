@@ -72,7 +72,11 @@ def test_an_unwritable_output_folder_is_refused_before_any_flight(
         assert "cannot write there" in capsys.readouterr().err
 
 
-RUNS = 24
+# The bench that writes docs/faults.json (GOFLOCK_FAULTS_JSON set) kills a 24-run study 20
+# times; the CI run kills a 12-run one 6 times: the same start-up and mid-flight kills, each a
+# fresh interpreter (most of the test's time).
+BENCH = bool(os.environ.get("GOFLOCK_FAULTS_JSON"))
+RUNS, KILLS = (24, 20) if BENCH else (12, 6)
 
 
 def _command(world_file, out, resume):
@@ -125,8 +129,8 @@ def _kill_at_random_moment(cmd, env, path, rng, startup_s, row_s) -> dict:
     return {"killed": False, "startup": during_startup}
 
 
-@pytest.mark.slow  # ~22 fresh interpreters (compiles cached on disk): ~4-6 min on 2 cores
-def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file, tmp_path):
+@pytest.mark.slow  # KILLS + ~3 fresh interpreters (compiles cached on disk): ~1-2 min (CI)
+def test_a_study_killed_at_random_moments_resumes_to_the_same_runs(world_file, tmp_path):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     env |= {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla-cache"),
             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
@@ -150,7 +154,7 @@ def test_a_study_killed_at_20_random_moments_resumes_to_the_same_runs(world_file
         "startup_s": round(first, 1),
         "row_s": round(row_s, 2),
     }
-    while record["kills"] < 20:
+    while record["kills"] < KILLS:
         record["attempts"] += 1
         cmd = _command(world_file, out, path.exists())
         outcome = _kill_at_random_moment(cmd, env, path, rng, first, row_s)
