@@ -3,7 +3,8 @@
 #   1. lint and format check;
 #   2. the default suite (native kernels when a C++ compiler is found);
 #   3. the pure-JAX path (GOFLOCK_NATIVE=0: what runs without a compiler and on a GPU): the
-#      perception, planner, occupancy, native-fallback and simulation tests again;
+#      perception, planner, occupancy and simulation tests again (the native-fallback tests
+#      set GOFLOCK_NATIVE in each process they start, so the default suite covers them);
 #   4. the slow tests (-m slow).
 # Extra arguments go to every pytest call (e.g. -x).
 set -euo pipefail
@@ -20,7 +21,6 @@ part "lint" bash -c "ruff check . && ruff format --check ."
 part "default suite" python -m pytest -q "$@"
 part "pure JAX (GOFLOCK_NATIVE=0)" env GOFLOCK_NATIVE=0 python -m pytest -q "$@" \
     tests/test_depth_perception.py tests/test_grid_astar.py \
-    tests/test_occupancy.py tests/test_native_fallback.py \
-    tests/test_sim.py
+    tests/test_occupancy.py tests/test_sim.py
 part "slow" python -m pytest -q -m slow "$@"
 printf '%s\n' "${times[@]}"
