@@ -198,10 +198,28 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+# ablation.toml's known-map cell, mode 3 only, 2 s flights; chunk = 1 so that 2 runs, the
+# resumed one and the third all fly one compiled batch shape
+TINY_ABLATION = """
+runs = 2
+seed = 1
+chunk = 1
+[cells.pillar-known]
+scenario = "pillar"
+controllers = ["ablation-3"]
+agents = 6
+[cells.pillar-known.settings]
+tau = 2.0
+n_neighbours = 3
+collision_response = "contact"
+perception = "known"
+t_max = 2.0
+"""
+
+
 def test_sweep_writes_outputs_resumes_and_reports(tmp_path):
     out = tmp_path / "ablation"
-    argv = ["sweep", str(SWEEPS / "ablation.toml"), "--out", str(out), "--cells", "pillar-known",
-            "--controllers", "ablation-3", "--runs", "2", "--set", "t_max=2",
+    argv = ["sweep", str(_write(tmp_path, TINY_ABLATION)), "--out", str(out), "--runs", "2",
             "--quiet"]  # fmt: skip
     assert cli.main(argv) == 0
     study = out / "pillar-known"

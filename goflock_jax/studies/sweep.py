@@ -129,7 +129,8 @@ def _flatten_settings(settings: dict, prefix: str = "") -> dict:
 
 def _build_cell(
     where: str, base: Path, spec: dict, top: dict, user: dict, runs: int | None, controllers
-) -> tuple[Study, int]:
+) -> Study:
+    """The Study of one merged cell ``spec`` (``where`` names it in errors)."""
     scenario, worlds = spec.get("scenario"), spec.get("worlds")
     if (scenario is None) == (worlds is None):
         raise ValueError(f"{where}: give exactly one of scenario = NAME or worlds = [FILE, ...]")
@@ -181,12 +182,11 @@ def _build_cell(
     except (ValueError, TypeError) as err:
         raise ValueError(f"{where}: {err}") from None
     chunk = top.get("chunk", DEFAULT_CHUNK)
-    study = Study(
+    return Study(
         params=params, cfg=cfg, controllers=chosen, scenario=scenario, world_files=world_files,
         n_agents=agents, runs=n_runs, seed=seed,
         chunk=max(1, min(chunk, n_runs * max(1, len(world_files)))),
     )  # fmt: skip
-    return study, n_runs
 
 
 def load_sweep(
@@ -239,7 +239,7 @@ def load_sweep(
             raise ValueError(f"{where} must be a table")
         _check_keys(where, specs[key], CELL_KEYS)
         spec = _merge(where, parts, specs[key])
-        study, _ = _build_cell(where, path.parent, spec, top, user, runs, chosen)
+        study = _build_cell(where, path.parent, spec, top, user, runs, chosen)
         built[key] = Cell(key, study, spec.get("report"), spec.get("figure"), spec.get("same_as"))
     return Sweep(
         name=top.get("name", path.stem), path=path, description=top.get("description", ""),
