@@ -90,8 +90,12 @@ def test_source_builds_without_target_clones(tmp_path):
 
 @needs_compiler
 def test_cache_key_includes_the_compiler_version(tmp_path, monkeypatch):
-    """Two compilers that differ only in their --version line get two libraries."""
+    """Two compilers that differ only in their --version line get two libraries. (A one-line
+    source stands in for the kernels: the key, not the build, is under test.)"""
     monkeypatch.setenv("GOFLOCK_NATIVE_CACHE", str(tmp_path / "cache"))
+    tiny = tmp_path / "tiny.cc"
+    tiny.write_text('extern "C" int goflock_tiny() { return 1; }\n')
+    monkeypatch.setattr(native, "SOURCE", tiny)
     libs = set()
     for version in ("c++ (fake) 1.0", "c++ (fake) 2.0"):
         wrapper = tmp_path / f"cxx-{version[-3:]}"
@@ -117,6 +121,10 @@ def test_first_load_is_thread_safe(tmp_path):
         "print(len(calls), all(out), len(out))\n"
     )
     env = _env(tmp_path)
+    # the kernels' usual cache (built once by this suite): the test is the lock, not the build
+    env.pop("GOFLOCK_NATIVE_CACHE")
+    if "GOFLOCK_NATIVE_CACHE" in os.environ:
+        env["GOFLOCK_NATIVE_CACHE"] = os.environ["GOFLOCK_NATIVE_CACHE"]
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", "True", "8"]
