@@ -124,16 +124,24 @@ def test_wheel_holds_the_package_without_tests_or_sweeps():
 
 
 @pytest.mark.slow
-def test_built_wheel_has_no_tests_or_sweeps(tmp_path):
-    """Build the wheel (no network: the build backend is already installed) and list it."""
-    import zipfile
+def test_built_package_has_no_tests_or_sweeps(tmp_path):
+    """setuptools' build_py (what the wheel holds, without the wheel tool) on a copy of the
+    project: the package and its data, no tests, no sweep files."""
+    import shutil
 
-    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-           "-w", str(tmp_path), str(ROOT)]  # fmt: skip
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copyfile(ROOT / name, src / name)
+    for name in ("goflock_jax", "tests", "sweeps"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    lib = tmp_path / "lib"
+    cmd = [sys.executable, "-c", "from setuptools import setup; setup()", "build_py",
+           "--build-lib", str(lib)]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=src)
     assert out.returncode == 0, out.stderr
-    (wheel,) = tmp_path.glob("goflock_jax-*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
+    names = [p.relative_to(lib).as_posix() for p in lib.rglob("*") if p.is_file()]
     assert "goflock_jax/cli.py" in names and "goflock_jax/native/wavefront.cc" in names
+    assert "goflock_jax/studies/sweep.py" in names
     assert not [n for n in names if n.startswith(("tests/", "sweeps/", "goflock_jax/tests/"))]
-    assert not [n for n in names if n.endswith(".toml") and "sweeps" in n]
+    assert not [n for n in names if n.endswith(".toml")], names
