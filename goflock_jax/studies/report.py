@@ -55,7 +55,7 @@ NOTE_AV = "Reading the paper's AV = 3.20 m/s for GO-Flock in Exp. 2"
 NOTE_DISCUSSION = "Where and why we differ"
 # The order of the sweeps on the page (any other sweep file follows, by name).
 PAGE_ORDER = ("exp1", "exp2", "ablation", "forest", "readings")
-# The order of the readings table's column groups, and of the claims' experiments.
+# The order of the experiments in the readings table's run counts.
 EXPERIMENTS = ("exp2", "ablation", "exp1")
 
 
