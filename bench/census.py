@@ -42,7 +42,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from goflock_jax import metrics, sim  # noqa: E402
+from goflock_jax import (  # noqa: E402
+    geometry,  # noqa: E402
+    metrics,
+    sim,
+)
 from goflock_jax import world as world_lib  # noqa: E402
 from goflock_jax.params import Config  # noqa: E402
 from goflock_jax.types import Params  # noqa: E402
@@ -67,7 +71,7 @@ def free_points(rng, probe, n: int, region_lo, region_hi):
     side = np.where(rng.uniform(size=len(cand)) < 0.5, lo[axis], hi[axis])
     cand[face, axis[face]] = side[face]
     margin = CLEARANCE + 0.05
-    cand = cand[world_lib.np_signed_distance(probe, cand) >= margin]
+    cand = cand[geometry.np_signed_distance(probe, cand) >= margin]
     pts = []
     for p in cand:
         if all(np.linalg.norm(p - q) >= margin for q in pts):

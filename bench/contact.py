@@ -22,8 +22,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import contact, sim
-from goflock_jax import world as world_lib
+from goflock_jax import contact, geometry, scenarios, sim
 from goflock_jax.params import Config, make_params
 
 
@@ -43,11 +42,11 @@ def main(argv=None):
     ap.add_argument("--t-max", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args(argv)
-    worlds = world_lib.scenario_batch("pillars", range(a.worlds))
+    worlds = scenarios.scenario_batch("pillars", range(a.worlds))
     keys = jax.random.split(jax.random.PRNGKey(0), a.worlds)
     base = dataclasses.replace(
         Config(), controller="baseline", baseline_eq5=False, t_max=a.t_max,
-        grid_shape=world_lib.grid_shape_for_bounds(world_lib.SCENARIO_BOUNDS["pillars"]),
+        grid_shape=geometry.grid_shape_for_bounds(scenarios.SCENARIO_BOUNDS["pillars"]),
     )  # fmt: skip
     pos = worlds.starts + 0.01  # [B, M, 3]
 
@@ -65,17 +64,17 @@ def main(argv=None):
         return jax.vmap(one)(w, p)
 
     out = {"worlds": a.worlds, "drones": int(pos.shape[1]), "t_max": a.t_max}
-    geometry = {"pass": [], "contact": []}
+    geometry_times = {"pass": [], "contact": []}
     flight = {"pass": [], "contact": []}
     cfgs = {r: dataclasses.replace(base, collision_response=r) for r in flight}
     params = make_params()
     for _ in range(2):  # alternate, twice
-        geometry["pass"].append(_best(plain, (worlds, pos), a.repeats))
-        geometry["contact"].append(_best(touching, (worlds, pos), a.repeats))
+        geometry_times["pass"].append(_best(plain, (worlds, pos), a.repeats))
+        geometry_times["contact"].append(_best(touching, (worlds, pos), a.repeats))
         for r, cfg in cfgs.items():
             flight[r].append(_best(sim.batch_rollout, (params, cfg, worlds, keys), a.repeats))
     ticks = cfgs["pass"].n_ticks
-    for name, times in (("geometry_s", geometry), ("flight_s", flight)):
+    for name, times in (("geometry_s", geometry_times), ("flight_s", flight)):
         out[name] = {r: min(t) for r, t in times.items()}
         out[name]["ratio"] = out[name]["contact"] / out[name]["pass"]
     out["per_tick_ms"] = {r: 1e3 * out["flight_s"][r] / ticks for r in flight}

@@ -57,8 +57,13 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
-from goflock_jax import apf, parallel, perception, sim  # noqa: E402
-from goflock_jax import world as world_lib  # noqa: E402
+from goflock_jax import (  # noqa: E402
+    parallel,
+    perception,
+    registry,
+    scenarios,  # noqa: E402
+    sim,
+)
 from goflock_jax.dynamics import point_mass_step  # noqa: E402
 from goflock_jax.params import Config, make_params  # noqa: E402
 
@@ -83,7 +88,7 @@ def _timed(fn, *args):
 
 
 def config(scenario: str, t_max: float) -> Config:
-    return Config(grid_shape=world_lib.SCENARIO_GRID[scenario], t_max=t_max)
+    return Config(grid_shape=scenarios.SCENARIO_GRID[scenario], t_max=t_max)
 
 
 def pipeline_rate(scenario: str, batch: int, t_max: float, devices: int) -> dict:
@@ -92,7 +97,7 @@ def pipeline_rate(scenario: str, batch: int, t_max: float, devices: int) -> dict
     params = make_params()
     n_dev = min(devices, batch)
     padded = parallel.padded_chunk(batch, n_dev)
-    worlds = world_lib.scenario_batch(scenario, [i % batch for i in range(padded)])
+    worlds = scenarios.scenario_batch(scenario, [i % batch for i in range(padded)])
     keys = jax.random.split(jax.random.key(0), padded)
     parallel.chunk_runner.cache_clear()
     run = parallel.chunk_runner(cfg, n_dev)
@@ -109,7 +114,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     """Seconds per call of each stage, vmapped over ``batch`` scenarios on one device."""
     cfg = config(scenario, t_max)
     params = make_params()
-    worlds = world_lib.scenario_batch(scenario, range(batch))
+    worlds = scenarios.scenario_batch(scenario, range(batch))
     keys = jax.random.split(jax.random.key(0), batch)
     build = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))
     known, _ = _timed(build, worlds)
@@ -126,7 +131,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     def ticks(w, p, v, pc):
         def tick(c, _):
             p, v = c
-            cmd = apf.flock_velocities(
+            cmd = registry.flock_velocities(
                 params, cfg.controller, cfg.n_neighbours, p, v, pc, w.goal, cfg=cfg
             )
             p, v = point_mass_step(p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel)
@@ -167,7 +172,7 @@ def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> d
     """Drone-steps per second of the APF + point-mass tick alone, with a fixed Percept."""
     cfg = config(scenario, 20.0)
     params = make_params()
-    worlds = world_lib.scenario_batch(scenario, range(batch))
+    worlds = scenarios.scenario_batch(scenario, range(batch))
     known = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))(worlds)
     pos0 = worlds.starts
     percepts = jax.jit(jax.vmap(lambda w, s, p: perception.flock_percepts(cfg, w, s, p)))(
@@ -178,7 +183,7 @@ def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> d
         def one(p, g, pc):
             def tick(c, _):
                 p, v = c
-                cmd = apf.flock_velocities(
+                cmd = registry.flock_velocities(
                     params, cfg.controller, cfg.n_neighbours, p, v, pc, g, cfg=cfg
                 )
                 return point_mass_step(

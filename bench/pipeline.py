@@ -70,7 +70,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from goflock_jax import apf, depth_perception, grid_astar, parallel, sim  # noqa: E402
+from goflock_jax import (  # noqa: E402
+    depth_perception,
+    geometry,  # noqa: E402
+    grid_astar,
+    numerics,
+    parallel,
+    registry,
+    scenarios,  # noqa: E402
+    sim,
+)
 from goflock_jax import occupancy as occ_lib  # noqa: E402
 from goflock_jax import raycast_depth as rd  # noqa: E402
 from goflock_jax import world as world_lib  # noqa: E402
@@ -86,14 +95,14 @@ def maxrss_mib() -> float:
 
 def make_cfg(scenario: str, t_max: float) -> Config:
     return dataclasses.replace(
-        Config(), perception="depth", t_max=t_max, grid_shape=world_lib.SCENARIO_GRID[scenario]
+        Config(), perception="depth", t_max=t_max, grid_shape=scenarios.SCENARIO_GRID[scenario]
     )
 
 
 def worlds_for(scenario: str, n: int):
     kw = (lambda i: {"layout": i % 2}) if scenario == "forest" else (lambda i: {})
     return world_lib.stack_worlds(
-        [world_lib.SCENARIOS[scenario](1000 + i, n_agents=N_AGENTS, **kw(i)) for i in range(n)]
+        [scenarios.SCENARIOS[scenario](1000 + i, n_agents=N_AGENTS, **kw(i)) for i in range(n)]
     )
 
 
@@ -203,7 +212,9 @@ def bench_stages(scenario, batch):
         def one(w, pos, vel, pc):
             def tick(c, _):
                 p, v = c
-                cmd = apf.flock_velocities(params, "goflock", cfg.n_neighbours, p, v, pc, w.goal)
+                cmd = registry.flock_velocities(
+                    params, "goflock", cfg.n_neighbours, p, v, pc, w.goal
+                )
                 p, v = point_mass_step(p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel)
                 return (p, v), sim.min_obstacle_distance(w, p) + sim.min_pairwise_distance(p)
 
@@ -255,7 +266,7 @@ def bench_warm_start(scenario, batch, t_max):
                 def body(carry, kk):
                     state, pos, vel = carry
                     state, pc, _ = depth_perception.update(params, cfg, w, state, pos, vel, kk)
-                    return (state, pos + 0.4 * apf.safe_unit(pc.w1 - pos), vel), state.rounds
+                    return (state, pos + 0.4 * numerics.safe_unit(pc.w1 - pos), vel), state.rounds
 
                 s0 = depth_perception.init(params, cfg, w, k)
                 ks = jax.random.split(k, int(t_max * cfg.perception_hz))
@@ -584,14 +595,14 @@ class NumpyPipeline:
                     nv = self.vel[i] + a * cfg.dt
                     self.pos[i] = self.pos[i] + 0.5 * (self.vel[i] + nv) * cfg.dt
                     self.vel[i] = nv
-                world_lib.np_signed_distance(self._world, self.pos)  # collision check
+                geometry.np_signed_distance(self._world, self.pos)  # collision check
         return self.pos
 
 
 def bench_numpy(seconds):
     params = make_params(phi_max=2.0)
     cfg = make_cfg("forest", seconds)
-    world = world_lib.forest(1000, layout=0, n_agents=N_AGENTS)
+    world = scenarios.forest(1000, layout=0, n_agents=N_AGENTS)
     ref = NumpyPipeline(params, cfg, world)
     ref._world = world
     t0 = time.perf_counter()

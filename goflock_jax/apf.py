@@ -34,27 +34,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from goflock_jax.numerics import TINY, safe_norm, safe_unit
 from goflock_jax.params import READING_CHOICES, Config
 from goflock_jax.types import Params, Percept, pytree_dataclass
 
-_TINY = 1e-12
 EQ5_GATES = READING_CHOICES["eq5_gate"]
 EQ5_SIDES = READING_CHOICES["eq5_sides"]
 EQ1_SCALINGS = READING_CHOICES["eq1_scaling"]
-
-
-def safe_norm(x: jax.Array) -> jax.Array:
-    """Euclidean norm over the last axis with a zero (not NaN) gradient at x = 0."""
-    sq = jnp.sum(x * x, axis=-1)
-    nonzero = sq > _TINY
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
-
-
-def safe_unit(x: jax.Array) -> jax.Array:
-    """x / |x| over the last axis; the zero vector maps to zero (value and gradient finite)."""
-    n = safe_norm(x)
-    nonzero = n > 0
-    return jnp.where(nonzero[..., None], x / jnp.where(nonzero, n, 1.0)[..., None], 0.0)
 
 
 def nearest_neighbours(pos: jax.Array, i: jax.Array, k: int) -> jax.Array:
@@ -173,7 +159,7 @@ def clamp_speed(v: jax.Array, phi_max: jax.Array, temperature: float = 0.0) -> j
     """Scale v so that |v| ≤ φmax, keeping its direction (eq. 1's scaling, "norm")."""
     speed = safe_norm(v)
     if temperature == 0.0:
-        return v * jnp.minimum(1.0, phi_max / jnp.maximum(speed, _TINY))
+        return v * jnp.minimum(1.0, phi_max / jnp.maximum(speed, TINY))
     return safe_unit(v) * soft_min(speed, phi_max, temperature)
 
 
@@ -279,28 +265,3 @@ def goflock_law(params: Params, view: AgentView) -> jax.Array:
     return goflock_velocity(
         params, p_i, view.pos, view.own, view.goal, weights, temperature, cfg=cfg
     )
-
-
-# Velocity laws by controller name: law(params, AgentView) -> f32[3]. Other modules register
-# theirs here (see `controllers`).
-CONTROLLER_FUNCTIONS = {"goflock": goflock_law}
-
-
-def flock_velocities(
-    params: Params, controller: str, n_neighbours: int, pos: jax.Array, vel: jax.Array,
-    percepts: Percept, goal: jax.Array, cfg=None,
-) -> jax.Array:  # fmt: skip
-    """Velocity commands f32[M,3] for every agent from believed pos/vel f32[M,3]; cfg (static
-    Config) reaches the laws through ``AgentView.cfg``."""
-    law = CONTROLLER_FUNCTIONS[controller]
-
-    def one(i):
-        nbrs = nearest_neighbours(pos, i, n_neighbours)
-        return law(params, AgentView(i, pos, vel, percepts, nbrs, goal, cfg))
-
-    return jax.vmap(one)(jnp.arange(pos.shape[0]))
-
-
-# The reference controllers (baseline, mcguire, ablation-1/2/3, olfati-saber) register
-# themselves into CONTROLLER_FUNCTIONS; importing them here makes every name available.
-from goflock_jax import controllers as _controllers  # noqa: E402, F401

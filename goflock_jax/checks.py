@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from goflock_jax import geometry
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, validate_config, validate_params
 from goflock_jax.types import Params, World
@@ -48,7 +49,7 @@ def check_params(params: Params, cfg: Config | None = None) -> None:
 
 def check_grid(cfg: Config, world: World, name: str) -> None:
     """The known-map planner grid covers the world's bounds (one unbatched world)."""
-    need = world_lib.grid_shape_for_bounds(np.asarray(world.bounds), cfg.grid_cell)
+    need = geometry.grid_shape_for_bounds(np.asarray(world.bounds), cfg.grid_cell)
     if any(n > g for n, g in zip(need, cfg.grid_shape, strict=True)):
         raise ValueError(
             f"Config.grid_shape = {cfg.grid_shape} at grid_cell = {cfg.grid_cell} m does not "

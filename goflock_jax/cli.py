@@ -178,6 +178,7 @@ def replay_main(args) -> int:
 
 def study_from_args(args):
     """Build the Study from parsed arguments; every check runs before anything compiles."""
+    from goflock_jax import geometry, scenarios
     from goflock_jax import world as world_lib
     from goflock_jax.experiment import Study
 
@@ -193,14 +194,13 @@ def study_from_args(args):
             cfg_over[name] = getattr(args, name)
     scenario = None if args.world else (args.scenario or "pillars")
     if scenario is not None and "grid_shape" not in cfg_over:
-        if scenario not in world_lib.SCENARIOS:
-            raise ValueError(f"--scenario {scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}")
-        cfg_over["grid_shape"] = world_lib.SCENARIO_GRID[scenario]
+        if scenario not in scenarios.SCENARIOS:
+            raise ValueError(f"--scenario {scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}")
+        cfg_over["grid_shape"] = scenarios.SCENARIO_GRID[scenario]
     if args.world and "grid_shape" not in cfg_over:
         cell = cfg_over.get("grid_cell", Config.grid_cell)
         shapes = [
-            world_lib.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell)
-            for f in args.world
+            geometry.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell) for f in args.world
         ]
         cfg_over["grid_shape"] = tuple(max(s[i] for s in shapes) for i in range(3))
     cfg = dataclasses.replace(Config(), **cfg_over)
@@ -279,12 +279,13 @@ def _add_tune_parser(sub) -> None:
 def tune_from_args(args):
     """(TuneSettings, initial Params, out path, holdout seed) from parsed arguments; every
     check runs here, before anything compiles."""
+    from goflock_jax import scenarios
     from goflock_jax import tune as tune_lib
 
     if args.method not in tune_lib.METHODS:
         raise ValueError(f"--method {args.method!r}; allowed: {list(tune_lib.METHODS)}")
-    if args.scenario not in tune_lib.world_lib.SCENARIOS:
-        allowed = sorted(tune_lib.world_lib.SCENARIOS)
+    if args.scenario not in scenarios.SCENARIOS:
+        allowed = sorted(scenarios.SCENARIOS)
         raise ValueError(f"--scenario {args.scenario!r}; allowed: {allowed}")
     steps = args.steps if args.steps is not None else args.generations
     if steps is None:
@@ -334,9 +335,9 @@ def tune_from_args(args):
 def _default_agents(scenario: str) -> int:
     import inspect
 
-    from goflock_jax import world as world_lib
+    from goflock_jax import scenarios
 
-    return inspect.signature(world_lib.SCENARIOS[scenario]).parameters["n_agents"].default
+    return inspect.signature(scenarios.SCENARIOS[scenario]).parameters["n_agents"].default
 
 
 def tune_main(args) -> int:

@@ -36,7 +36,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import world as world_lib
+from goflock_jax import geometry
 from goflock_jax.types import World, pytree_dataclass
 
 PROJECTION_ROUNDS = 4
@@ -61,11 +61,11 @@ def surface(world: World, pos: jax.Array) -> Surface:
     """One pass over every primitive for every drone at pos f32[M,3]."""
 
     def one(p):
-        sd, points = world_lib.primitive_distances(world, p)
+        sd, points = geometry.primitive_distances(world, p)
         _, k = jax.lax.top_k(-sd, min(NEAREST, sd.shape[0]))
         sd, d = sd[k], p - points[k]
         sq = jnp.sum(d * d, axis=-1)
-        ok = (sq > _MIN_NORMAL_LENGTH**2) & (sd < 0.5 * world_lib.FAR)
+        ok = (sq > _MIN_NORMAL_LENGTH**2) & (sd < 0.5 * geometry.FAR)
         inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
         # outside, p - nearest point points out of the obstacle; inside, into it
         sign = jnp.where(sd >= 0, 1.0, -1.0)
@@ -92,10 +92,10 @@ def project(before: Surface, pos: jax.Array, vel: jax.Array, radius: float):
     def one(x_old, sd, normal, x, v):
         has_normal = jnp.any(normal != 0.0, axis=-1)
         # n_k · x >= r - s_k + n_k · x_old (x itself is kept, unrounded, where nothing binds)
-        bound = jnp.where(has_normal, radius - sd + normal @ x_old, -world_lib.FAR)
+        bound = jnp.where(has_normal, radius - sd + normal @ x_old, -geometry.FAR)
         x = _most_violated_rounds(x, normal, bound, PROJECTION_ROUNDS)
         touching = has_normal & (normal @ x <= bound + _TOUCH_TOLERANCE)
-        v_bound = jnp.where(touching, 0.0, -world_lib.FAR)
+        v_bound = jnp.where(touching, 0.0, -geometry.FAR)
         return x, _most_violated_rounds(v, normal, v_bound, PROJECTION_ROUNDS)
 
     return jax.vmap(one)(before.pos, before.sd, before.normal, pos, vel)

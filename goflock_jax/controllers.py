@@ -1,9 +1,8 @@
-"""The paper's reference controllers, registered into ``apf.CONTROLLER_FUNCTIONS``.
+"""The paper's reference controllers (the laws only; `registry` maps names to laws).
 
 Every law has the signature ``law(params, view: apf.AgentView) -> f32[3]`` (a velocity command,
-clamped to φmax) and is selected by ``Config.controller``. Importing ``goflock_jax.apf``
-registers them (apf imports this module at its end), so ``goflock run --controller baseline``
-works without any extra import.
+clamped to φmax) and is selected by ``Config.controller`` through
+``registry.CONTROLLER_FUNCTIONS``.
 
 Controllers (paper, Baseline Comparisons and Ablation Study):
 
@@ -85,9 +84,9 @@ from goflock_jax.apf import (
     goal_term,
     neighbour_term,
     obstacle_term,
-    safe_unit,
     scale_command,
 )
+from goflock_jax.numerics import safe_unit
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept
 
@@ -151,7 +150,8 @@ def baseline_sum(params: Params, view: AgentView) -> jax.Array:
 
 
 def baseline_law(params: Params, view: AgentView) -> jax.Array:
-    """Baseline: eqs. 1-5 with w1 = g, w3/w4 removed (no eq. 5), no perception module."""
+    """Baseline: eqs. 1-5 with w1 = g, w3/w4 removed, no perception module; eq. 5 along
+    p̂(i-w2) while ``Config.baseline_eq5`` (the default), none without it."""
     return _scaled(params, view, baseline_sum(params, view))
 
 
@@ -377,14 +377,3 @@ def olfati_saber_law(params: Params, view: AgentView) -> jax.Array:
     t = _cfg(view).vel_time_constant
     u = olfati_saber_acceleration(params, view)
     return clamp_speed(view.vel[view.i] + t * u, params.phi_max)
-
-
-LAWS = {
-    "baseline": baseline_law,
-    "mcguire": mcguire_law,
-    "ablation-1": ablation1_law,
-    "ablation-2": ablation2_law,
-    "ablation-3": ablation3_law,
-    "olfati-saber": olfati_saber_law,
-}
-apf.CONTROLLER_FUNCTIONS.update(LAWS)

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from goflock_jax.apf import safe_norm
+from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
 from goflock_jax.types import pytree_dataclass
 

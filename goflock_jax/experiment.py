@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from goflock_jax import metrics, parallel
+from goflock_jax import metrics, parallel, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta, check_grid
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
@@ -49,7 +49,7 @@ FIGURE_RUNS = 1  # trajectories kept per controller for the figure
 class Study:
     """What to run. Exactly one of ``scenario`` / ``world_files`` is set.
 
-    scenario     a generator name in world.SCENARIOS
+    scenario     a generator name in scenarios.SCENARIOS
     world_files  user worlds (JSON); each is run ``runs`` times with different noise keys
     controllers  controller names (each runs the same scenarios)
     n_agents     drones per scenario (generated scenarios only; files fix their own)
@@ -104,9 +104,9 @@ class ScenarioSource:
             self.file_worlds = world_lib.unstack_worlds(world_lib.stack_worlds(worlds))
             self.n_total = len(worlds) * study.runs
         else:
-            if study.scenario not in world_lib.SCENARIOS:
+            if study.scenario not in scenarios.SCENARIOS:
                 raise ValueError(
-                    f"--scenario {study.scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}"
+                    f"--scenario {study.scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}"
                 )
             self.n_total = study.runs
 
@@ -122,7 +122,7 @@ class ScenarioSource:
             kwargs["layout"] = run % 2
         if study.scenario == "pillars":
             kwargs["layout"] = study.cfg.pillars_layout
-        world = world_lib.SCENARIOS[study.scenario](s, **kwargs)
+        world = scenarios.SCENARIOS[study.scenario](s, **kwargs)
         return world, f"{study.scenario}:{s}"
 
 

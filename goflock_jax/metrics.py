@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from goflock_jax.apf import safe_norm
+from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
 from goflock_jax.types import Trajectory, pytree_dataclass
 

@@ -94,8 +94,8 @@ class Config:
                         equation) | only the part pointing toward the obstacle (obstacle-ward)
     eq1_scaling         eq. 1's scaling to φmax: norm clamp (norm) | per-axis clip (axis)
     start_formation     generated scenarios' start: planar 3x3-style lattice (planar) | a 3D
-                        body-centred-cubic cluster (cluster3d), see world.start_cluster
-    pillars_layout      Experiment 2's field: random (Poisson-disk, world.pillars) | lattice
+                        body-centred-cubic cluster (cluster3d), see scenarios.start_cluster
+    pillars_layout      Experiment 2's field: random (Poisson-disk, scenarios.pillars) | lattice
                         (the earlier jittered hexagonal lattice)
     """
 

@@ -15,8 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import grid_astar
-from goflock_jax import world as world_lib
+from goflock_jax import geometry, grid_astar
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, World, pytree_dataclass
 
@@ -38,7 +37,7 @@ class KnownMap:
     converged: jax.Array
 
 
-# Rasterise through a per-cell candidate index of the primitives (`world.geometry_index`: the
+# Rasterise through a per-cell candidate index of the primitives (`geometry.geometry_index`: the
 # same occupancy, a few primitives per cell instead of all); False evaluates every padded
 # primitive at every cell (the reference the tests compare to). The index is not kept in the
 # KnownMap: the rollout's loops would carry (and under vmap select) it every period.
@@ -47,7 +46,7 @@ INDEXED_GEOMETRY = True
 
 def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     """Rasterise the world over its bounds, inflate by δ, plan from the goal once."""
-    origin = world_lib.known_grid_origin(world)
+    origin = geometry.known_grid_origin(world)
     # Conservative rasterisation: a cell is occupied when any point of it lies within δ of an
     # obstacle (centre distance < δ + half the cell diagonal), as a voxel that a surface touches
     # would be after inflation by δ. Every point of a free cell then keeps at least δ clearance.
@@ -55,9 +54,9 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     inflate = jax.lax.stop_gradient(params.delta) + half_diagonal
     index = None
     if INDEXED_GEOMETRY:
-        shape = world_lib.index_shape(cfg.grid_shape, cfg.grid_cell)
-        index = world_lib.geometry_index(world, origin, shape)
-    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
+        shape = geometry.index_shape(cfg.grid_shape, cfg.grid_cell)
+        index = geometry.geometry_index(world, origin, shape)
+    occupied = geometry.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
@@ -82,8 +81,8 @@ def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) ->
     w1 = jnp.where(
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)
     )
-    w2, _ = world_lib.nearest_obstacle_point(world, p_i)
-    w3, w4, _ = world_lib.segment_obstacle_closest(world, p_i, w1, cfg.segment_samples)
+    w2, _ = geometry.nearest_obstacle_point(world, p_i)
+    w3, w4, _ = geometry.segment_obstacle_closest(world, p_i, w1, cfg.segment_samples)
     percept = Percept(w1=w1, w2=w2, w3=w3, w4=w4, goal_visible=plan.goal_visible)
     return jax.lax.stop_gradient(percept)
 

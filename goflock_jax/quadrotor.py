@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from goflock_jax.extras import require
+from goflock_jax.numerics import safe_norm
 from goflock_jax.types import pytree_dataclass, replace
 
 mujoco = require("mujoco", "mjx")
@@ -336,13 +337,6 @@ def substeps_for(nav_dt: float, physics_hz: float) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def _safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
-    """Euclidean norm with a finite (zero) gradient at x = 0."""
-    sq = jnp.sum(x * x, axis=axis)
-    pos = sq > _EPS
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
 def quat_to_rot(q: jax.Array) -> jax.Array:
     """(w, x, y, z) quaternions f32[...,4] → rotation matrices f32[...,3,3] (normalises q)."""
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
@@ -373,7 +367,7 @@ def yaw_to_quat(yaw: jax.Array) -> jax.Array:
 
 def _quat_integrate(q: jax.Array, omega: jax.Array, dt) -> jax.Array:
     """q ⊗ exp(omega dt / 2) normalised: MuJoCo's free-joint rotation update (omega in body)."""
-    angle = _safe_norm(omega) * dt
+    angle = safe_norm(omega) * dt
     half = 0.5 * angle
     # sin(half) / |omega| written as (dt/2) sinc(half / π), smooth at omega = 0
     scale = 0.5 * dt * jnp.sinc(half / jnp.pi)
@@ -410,15 +404,15 @@ def velocity_controller(
     # thrust-axis limits: vertical specific force in a band, tilt of the thrust axis ≤ tilt_max
     az = jnp.clip(acc[2], p.acc_z_min, p.acc_z_max)
     h = acc[:2]
-    h_norm = _safe_norm(h)
+    h_norm = safe_norm(h)
     h_cap = az * jnp.tan(p.tilt_max)
     h = h * jnp.where(h_norm > h_cap, h_cap / jnp.where(h_norm > h_cap, h_norm, 1.0), 1.0)
     acc = jnp.concatenate([h, az[None]])
     # desired attitude: body z along the thrust axis, body x as close to the yaw heading as can be
-    z_d = acc / _safe_norm(acc)
+    z_d = acc / safe_norm(acc)
     x_c = jnp.stack([jnp.cos(yaw_des), jnp.sin(yaw_des), jnp.zeros_like(yaw_des)])
     y_d = jnp.cross(z_d, x_c)
-    y_d = y_d / _safe_norm(y_d)
+    y_d = y_d / safe_norm(y_d)
     x_d = jnp.cross(y_d, z_d)
     r_d = jnp.stack([x_d, y_d, z_d], axis=-1)
     r = quat_to_rot(quat)
@@ -659,11 +653,7 @@ def make_quadrotor_dynamics(
             return mjx_step(state, v_cmd, n, model=model, params=p, yaw_cmd=yaw_cmd)
 
     else:
-        from goflock_jax.world import world_capacity
-
-        template, data0, ids = _contact_model_and_data(
-            world_capacity(obstacles), float(drone_radius), dt
-        )
+        template, data0, ids = _contact_model_and_data(obstacles.capacity, float(drone_radius), dt)
         model = place_obstacles(template, ids, obstacles)
 
         def step_fn(state: QuadState, v_cmd, yaw_cmd=None) -> QuadState:

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import apf, experiment, extras, grid_astar, metrics, parallel, perception, sim
+from goflock_jax import experiment, extras, grid_astar, metrics, parallel, perception, registry, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config, validate_params
 from goflock_jax.raycast_depth import Camera
@@ -266,7 +266,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
 
     def command(t, p, v):
         k_pos, _ = jax.random.split(jax.random.fold_in(period_key, t))
-        return apf.flock_velocities(
+        return registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, sim._believed(cfg, p, k_pos), v,
             percepts, world.goal, cfg=cfg,
         )  # fmt: skip

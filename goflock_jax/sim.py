@@ -28,11 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import apf, contact, perception
-from goflock_jax import world as world_lib
-from goflock_jax.apf import safe_norm
+from goflock_jax import contact, geometry, perception, registry
 from goflock_jax.checks import check_keys, check_rollout
 from goflock_jax.dynamics import make_dynamics
+from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, Trajectory, World, pytree_dataclass, replace
 
@@ -71,7 +70,7 @@ def min_pairwise_distance(pos: jax.Array) -> jax.Array:
 
 def min_obstacle_distance(world: World, pos: jax.Array) -> jax.Array:
     """Smallest signed distance from any drone centre to an obstacle surface."""
-    return jnp.min(jax.vmap(lambda p: world_lib.signed_distance(world, p))(pos))
+    return jnp.min(jax.vmap(lambda p: geometry.signed_distance(world, p))(pos))
 
 
 def initial_perception(params: Params, cfg: Config, world: World, key: jax.Array):
@@ -149,7 +148,7 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, ma
 
     def tick(c: _Carry, t):
         k_pos, k_vel = jax.random.split(jax.random.fold_in(period_key, t))
-        v_cmd = apf.flock_velocities(
+        v_cmd = registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, _believed(cfg, c.body.pos, k_pos),
             c.body.vel, percepts, world.goal, cfg=cfg,
         )  # fmt: skip

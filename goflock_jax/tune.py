@@ -9,7 +9,7 @@ Objective (one scenario, averaged over the T ticks of a fixed horizon; then over
        drone's distance to the goal, integrated over time (a smooth proxy of time to goal: a
        flock that flies straight at constant speed halves it by arriving twice as fast)
     O  obstacle: (1/TM) Σ_t Σ_i relu(d_obs - sd(x_i(t)))² / d_obs², sd the exact signed distance
-       to the obstacles (world.signed_distance), d_obs = ``Objective.obstacle_margin``
+       to the obstacles (geometry.signed_distance), d_obs = ``Objective.obstacle_margin``
     C  inter-agent: (1/TM) Σ_t Σ_i Σ_{j≠i} relu(d_int - |x_i - x_j|)² / d_int²
     S  spacing band: (1/TM) Σ_t Σ_i relu(|n_i(t) - τ_ref| - b)² / τ_ref², n_i the distance to
        the nearest other drone: zero while every drone keeps its nearest neighbour within
@@ -67,10 +67,11 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from goflock_jax import geometry, scenarios
 from goflock_jax import world as world_lib
-from goflock_jax.apf import safe_norm
 from goflock_jax.checks import check_params
 from goflock_jax.extras import require
+from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config, make_params, params_to_dict, validate_config
 from goflock_jax.sim import initial_perception, rollout, rollout_scan
 from goflock_jax.types import (
@@ -150,7 +151,7 @@ def trajectory_loss(objective: Objective, world: World, traj: Trajectory) -> Los
 
     # One tick at a time, rematerialised on the backward pass: the per-primitive distances of
     # every tick would otherwise be kept for the backward pass (~28 MB per pillars scenario).
-    tick_sd = jax.checkpoint(jax.vmap(lambda p: world_lib.signed_distance(world, p)))
+    tick_sd = jax.checkpoint(jax.vmap(lambda p: geometry.signed_distance(world, p)))
     sd = jax.lax.map(tick_sd, pos)
     obstacle = jnp.mean(jnp.maximum(ob.obstacle_margin - sd, 0.0) ** 2) / ob.obstacle_margin**2
 
@@ -272,7 +273,7 @@ class TuneSettings:
     """One tuning run.
 
     method       grad | cmaes | snes | openes
-    scenario     a world.SCENARIOS generator; training world r uses the seed
+    scenario     a scenarios.SCENARIOS generator; training world r uses the seed
                  experiment.world_seed(seed, r) and noise key fold_in(PRNGKey(seed), r), as
                  run r of ``goflock run --seed SEED`` (held-out evaluation uses another seed)
     n_scenarios  training scenarios
@@ -320,8 +321,8 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
     """Raise ValueError naming the first bad setting (nothing compiles here)."""
     if s.method not in METHODS:
         raise ValueError(f"--method {s.method!r}; allowed: {list(METHODS)}")
-    if s.scenario not in world_lib.SCENARIOS:
-        raise ValueError(f"--scenario {s.scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}")
+    if s.scenario not in scenarios.SCENARIOS:
+        raise ValueError(f"--scenario {s.scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}")
     for name, flag in (("n_scenarios", "--scenarios"), ("batch", "--batch"),
                        ("steps", "--steps/--generations")):  # fmt: skip
         value = getattr(s, name)
@@ -367,8 +368,8 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
     over = dict(s.config)
     cell = over.get("grid_cell", Config.grid_cell)
     if "grid_shape" not in over:
-        over["grid_shape"] = world_lib.grid_shape_for_bounds(
-            world_lib.SCENARIO_BOUNDS[s.scenario], cell
+        over["grid_shape"] = geometry.grid_shape_for_bounds(
+            scenarios.SCENARIO_BOUNDS[s.scenario], cell
         )
     if exact is None:
         exact = s.method != "grad"

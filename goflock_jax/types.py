@@ -96,6 +96,11 @@ class World:
     def n_agents(self) -> int:
         return self.starts.shape[-2]
 
+    @property
+    def capacity(self) -> tuple[int, int, int]:
+        """(NB, NC, NE), the primitive capacities (of an unbatched or batched world)."""
+        return (self.box_mask.shape[-1], self.cyl_mask.shape[-1], self.ell_mask.shape[-1])
+
 
 @pytree_dataclass
 class Percept:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import jax
 
-from goflock_jax import world as world_lib
+from goflock_jax import scenarios
 from goflock_jax.cli import _parse_set, _split_settings
 from goflock_jax.experiment import Study, format_table, run_study
 from goflock_jax.params import COLLISION_RESPONSES, PERCEPTIONS, Config, make_params
@@ -124,7 +124,7 @@ def make_study(
             raise ValueError(f"--controllers {args.controllers!r}; this sweep runs {controllers}")
         controllers = chosen
     param_over, cfg_over = dict(params or {}), dict(config or {})
-    cfg_over.setdefault("grid_shape", world_lib.SCENARIO_GRID[scenario])
+    cfg_over.setdefault("grid_shape", scenarios.SCENARIO_GRID[scenario])
     user_params, user_cfg = _split_settings(_parse_set(args.set))
     param_over.update(user_params)
     cfg_over.update(user_cfg)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goflock_jax import world as world_lib
+from goflock_jax import scenarios
 
 
 def _segment_point_distance(a, b, p) -> float:
@@ -75,12 +75,12 @@ def nearest_gaps(world) -> np.ndarray:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--seeds", type=int, default=100)
-    p.add_argument("--layout", default="random", choices=world_lib.PILLARS_LAYOUTS)
+    p.add_argument("--layout", default="random", choices=scenarios.PILLARS_LAYOUTS)
     p.add_argument("--out", default="docs/results/pillars_gaps.md")
     args = p.parse_args(argv)
     counts, gaps = [], []
     for seed in range(args.seeds):
-        w = world_lib.pillars(seed, layout=args.layout)
+        w = scenarios.pillars(seed, layout=args.layout)
         counts.append(int(np.sum(w.box_mask) + np.sum(w.cyl_mask)))
         gaps.append(nearest_gaps(w))
     g = np.concatenate(gaps)

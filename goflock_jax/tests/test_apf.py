@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from goflock_jax import apf
+from goflock_jax import apf, numerics, registry
 from goflock_jax.params import make_params
 from goflock_jax.types import Percept
 
@@ -93,7 +93,7 @@ def test_properties_projection_and_speed(p_i, nbrs, w2, w3, w4, w1):
     pc = percept(w1=w1, w2=w2, w3=w3, w4=w4)
     p_i, nbrs = jnp.asarray(p_i, jnp.float32), jnp.asarray(nbrs, jnp.float32)
     v = apf.neighbour_term(P, p_i, nbrs)
-    n = apf.safe_unit(pc.w4 - pc.w3)
+    n = numerics.safe_unit(pc.w4 - pc.w3)
     tilde = apf.project_out(v, pc.w4 - pc.w3)
     # After eq. 5 no neighbour component points along p̂(w3 - w4).
     assert np.all(np.abs(np.asarray(tilde @ n)) <= 1e-4 * (1 + np.abs(np.asarray(v)).max()))
@@ -133,7 +133,7 @@ def test_flock_velocities_shapes_and_bound(m):
     pos = jnp.asarray(rng.normal(size=(m, 3)) * 2, jnp.float32)
     pcs = jax.vmap(lambda _: percept())(jnp.arange(m))
     goal = jnp.array([20.0, 0, 0])
-    v = apf.flock_velocities(P, "goflock", min(m - 1, 3), pos, pos * 0, pcs, goal)
+    v = registry.flock_velocities(P, "goflock", min(m - 1, 3), pos, pos * 0, pcs, goal)
     assert v.shape == (m, 3)
     assert np.all(np.linalg.norm(np.asarray(v), axis=1) <= 2.0 + 1e-5)
 

@@ -1,7 +1,7 @@
 """Contact with obstacles (collision_response = "contact"): stop at the surface, slide along it.
 
 References: the point mass's closed-form first-order response, the walls' analytic positions,
-and world.np_signed_distance (NumPy, float64) for the clearance of whole flights.
+and geometry.np_signed_distance (NumPy, float64) for the clearance of whole flights.
 """
 
 import dataclasses
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import contact, metrics, sim
+from goflock_jax import contact, geometry, metrics, scenarios, sim
 from goflock_jax import world as world_lib
 from goflock_jax.dynamics import make_dynamics, point_mass_step
 from goflock_jax.experiment import world_seed
@@ -95,7 +95,7 @@ def test_drone_pushed_into_a_concave_corner_stops_at_distance_r_from_both_faces(
     pos, vel = fly(corner, [3.0, 0.0, 3.0], [1.0, 1.0, 0.0])
     np.testing.assert_allclose(pos[-1], [4.5 - R, 2.0 - R, 3.0], atol=1e-5)
     np.testing.assert_allclose(vel[-1], 0.0, atol=1e-5)
-    assert world_lib.np_signed_distance(corner, pos).min() >= R - 1e-5
+    assert geometry.np_signed_distance(corner, pos).min() >= R - 1e-5
 
 
 @pytest.mark.parametrize(
@@ -110,7 +110,7 @@ def test_drone_pushed_into_a_concave_corner_stops_at_distance_r_from_both_faces(
 def test_drone_slides_around_a_convex_obstacle_never_closer_than_r(obstacles, start_y):
     world = _world(**obstacles)
     pos, vel = fly(world, [3.0, start_y, 3.0], [1.0, 0.0, 0.0])
-    clearance = world_lib.np_signed_distance(world, pos)
+    clearance = geometry.np_signed_distance(world, pos)
     assert clearance.min() >= R - 1e-4
     assert clearance.min() < R + 0.01  # it touched
     assert pos[-1, 0] > 5.0  # and went on around it
@@ -176,7 +176,7 @@ def responses():
 def test_stop_ends_at_the_collision_pass_flies_through_contact_keeps_out(responses):
     world, out = responses
     clearance = {
-        r: world_lib.np_signed_distance(world, np.asarray(t.pos).reshape(-1, 3)).min()
+        r: geometry.np_signed_distance(world, np.asarray(t.pos).reshape(-1, 3)).min()
         for r, (_, t) in out.items()
     }
     stop, passed, touched = (out[r][1] for r in ("stop", "pass", "contact"))
@@ -276,11 +276,11 @@ def test_rigid_body_pushed_into_a_wall_stops_at_the_point_mass_answer_and_slides
 def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
     dynamics, seeds, t_max, layout
 ):
-    worlds = world_lib.scenario_batch("pillars", seeds, layout=layout)
+    worlds = scenarios.scenario_batch("pillars", seeds, layout=layout)
     cfg = dataclasses.replace(
         Config(), controller="baseline", baseline_eq5=False, collision_response="contact",
         dynamics=dynamics, t_max=t_max,
-        grid_shape=world_lib.grid_shape_for_bounds(world_lib.SCENARIO_BOUNDS["pillars"]),
+        grid_shape=geometry.grid_shape_for_bounds(scenarios.SCENARIO_BOUNDS["pillars"]),
     )  # fmt: skip
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(len(seeds))])  # no noise: unused
     traj = sim.batch_rollout(make_params(), cfg, worlds, keys)
@@ -290,7 +290,7 @@ def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
     for i in range(len(seeds)):
         world = world_lib.world_at(worlds, i)
         pos = np.asarray(traj.pos[i]).reshape(-1, 3)
-        clearance.append(world_lib.np_signed_distance(world, pos).min())
+        clearance.append(geometry.np_signed_distance(world, pos).min())
         assert clearance[-1] >= R - 1e-4 - soft
         # the run ends only at the goal or the time limit, never at a collision
         assert bool(m.arrived[i]) or bool(traj.active[i, -1])

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import apf, controllers
+from goflock_jax import apf, controllers, registry
 from goflock_jax.params import CONTROLLERS, Config, make_params, validate_config
 from goflock_jax.types import Percept
 
@@ -36,11 +36,11 @@ def view_of(pos, percepts, i=0, vel=None, k=None, goal=GOAL, cfg=None):
 
 
 def law(name):
-    return apf.CONTROLLER_FUNCTIONS[name]
+    return registry.CONTROLLER_FUNCTIONS[name]
 
 
 def test_every_config_name_has_a_law():
-    assert set(CONTROLLERS) == set(apf.CONTROLLER_FUNCTIONS)
+    assert set(CONTROLLERS) == set(registry.CONTROLLER_FUNCTIONS)
     for name in CONTROLLERS:
         validate_config(Config(controller=name))
 
@@ -303,7 +303,7 @@ def test_every_law_bounded_finite_and_jittable(name):
         [one_percept(w2=(1.0, 1.0, 0), w3=(2.0, 0.3, 0), goal_visible=i % 2 == 0) for i in range(4)]
     )
     pm = make_params()
-    f = jax.jit(lambda p: apf.flock_velocities(pm, name, 3, p, vel, pcs, GOAL, cfg=Config()))
+    f = jax.jit(lambda p: registry.flock_velocities(pm, name, 3, p, vel, pcs, GOAL, cfg=Config()))
     v = np.asarray(f(pos))
     assert v.shape == (4, 3) and np.all(np.isfinite(v))
     assert np.all(np.linalg.norm(v, axis=1) <= 2.0 * (1 + 1e-5))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import depth_perception as dp
-from goflock_jax import sim
+from goflock_jax import geometry, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config
 from goflock_jax.raycast_depth import Camera
@@ -68,7 +68,7 @@ def test_w2_close_to_exact_nearest_point(dy):
     world = make([box, far_box()], STARTS, [10.0, 0.0, 2.0])
     _, pc, _ = update_once(world)
     p = np.asarray(world.starts[0])
-    exact, d_exact = world_lib.nearest_obstacle_point(world, world.starts[0])
+    exact, d_exact = geometry.nearest_obstacle_point(world, world.starts[0])
     w2 = np.asarray(pc.w2[0])
     # w2 is the nearest point of the occupied cubes: never farther than the surface, at most a
     # cell diagonal nearer, and within about a cell of the exact nearest point

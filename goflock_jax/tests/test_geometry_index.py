@@ -1,7 +1,7 @@
-"""The candidate index of a world's primitives (world.geometry_index) and the known-map speed-ups:
-the index holds the nearest primitive of every point (NumPy float64 reference), the indexed
-distances and rasterisation equal the exhaustive ones, the known-map pipeline with the index
-equals the exhaustive one bit for bit, and scenario_loop "auto" picks vmap on accelerators."""
+"""The candidate index of a world's primitives (geometry.geometry_index) and the known-map
+speed-ups: the index holds the nearest primitive of every point (NumPy float64 reference), the
+indexed distances and rasterisation equal the exhaustive ones, the known-map pipeline with the
+index equals the exhaustive one bit for bit, and scenario_loop "auto" picks vmap on accelerators."""
 
 import dataclasses
 
@@ -10,8 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import perception, sim
-from goflock_jax import world as world_lib
+from goflock_jax import geometry, perception, scenarios, sim
 from goflock_jax.params import Config, make_params
 
 SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
@@ -20,9 +19,9 @@ SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
 @pytest.fixture(scope="module", params=SCENES, ids=[s for s, _ in SCENES])
 def world_and_index(request):
     name, seed = request.param
-    world = world_lib.SCENARIOS[name](seed)
-    shape = world_lib.index_shape(world_lib.SCENARIO_GRID[name], 0.5)
-    build = jax.jit(lambda w: world_lib.geometry_index(w, world_lib.known_grid_origin(w), shape))
+    world = scenarios.SCENARIOS[name](seed)
+    shape = geometry.index_shape(scenarios.SCENARIO_GRID[name], 0.5)
+    build = jax.jit(lambda w: geometry.geometry_index(w, geometry.known_grid_origin(w), shape))
     return name, world, build(world)
 
 
@@ -37,7 +36,7 @@ def test_every_cell_holds_the_nearest_primitive_float64(world_and_index):
     _, world, index = world_and_index
     assert bool(jnp.all(index.exact))
     pts = _points(world, 3000, 0)
-    per = world_lib.np_primitive_distances(world, pts)
+    per = geometry.np_primitive_distances(world, pts)
     kinds = [("box", "box_mask", "box", "box_ok"), ("cylinder", "cyl_mask", "cyl", "cyl_ok"),
              ("ellipsoid", "ell_mask", "ell", "ell_ok")]  # fmt: skip
     best = np.full(len(pts), np.inf)
@@ -52,7 +51,7 @@ def test_every_cell_holds_the_nearest_primitive_float64(world_and_index):
             best = np.where(closer, d[np.arange(len(pts)), j], best)
             best_kind = np.where(closer, k, best_kind)
             best_idx = np.where(closer, valid[j], best_idx)
-    cells = np.floor((pts - np.asarray(index.origin)) / world_lib.INDEX_CELL).astype(int)
+    cells = np.floor((pts - np.asarray(index.origin)) / geometry.INDEX_CELL).astype(int)
     inside = np.all((cells >= 0) & (cells < np.asarray(index.exact.shape)), 1)
     assert inside.mean() > 0.95
     for p in np.flatnonzero(inside):
@@ -67,8 +66,8 @@ def test_indexed_distance_equals_exhaustive_inside_outside_and_on_fallback(world
     all marked inexact (fallback everywhere): the same signed distances as `signed_distance`."""
     _, world, index = world_and_index
     pts = jnp.asarray(_points(world, 2000, 1, margin=3.0))
-    want = jax.jit(jax.vmap(lambda p: world_lib.signed_distance(world, p)))(pts)
-    indexed = jax.jit(jax.vmap(world_lib.signed_distance_indexed, (None, None, 0)))
+    want = jax.jit(jax.vmap(lambda p: geometry.signed_distance(world, p)))(pts)
+    indexed = jax.jit(jax.vmap(geometry.signed_distance_indexed, (None, None, 0)))
     no_cell = dataclasses.replace(index, exact=jnp.zeros_like(index.exact))
     for idx in (index, no_cell):
         got = indexed(world, idx, pts)
@@ -80,11 +79,11 @@ def test_indexed_distance_equals_exhaustive_inside_outside_and_on_fallback(world
 
 def test_indexed_rasterisation_equals_exhaustive(world_and_index):
     name, world, index = world_and_index
-    shape = world_lib.SCENARIO_GRID[name]
-    origin = world_lib.known_grid_origin(world)
+    shape = scenarios.SCENARIO_GRID[name]
+    origin = geometry.known_grid_origin(world)
     for inflate in (0.3 + 0.5 * 3**0.5 / 2, 1.0):
-        want = jax.jit(lambda w, i=inflate: world_lib.rasterize(w, origin, 0.5, shape, i))(world)
-        got = jax.jit(lambda w, x, i=inflate: world_lib.rasterize(w, origin, 0.5, shape, i, x))(
+        want = jax.jit(lambda w, i=inflate: geometry.rasterize(w, origin, 0.5, shape, i))(world)
+        got = jax.jit(lambda w, x, i=inflate: geometry.rasterize(w, origin, 0.5, shape, i, x))(
             world, index
         )
         assert bool(jnp.array_equal(got, want)) and 0 < int(want.sum()) < want.size
@@ -94,9 +93,9 @@ def test_indexed_rasterisation_equals_exhaustive(world_and_index):
 def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, n):
     """A batch of known-map rollouts with the candidate index equals the exhaustive reference
     (every query over all padded primitives) bit for bit."""
-    cfg = Config(grid_shape=world_lib.SCENARIO_GRID[name], t_max=4.0)
+    cfg = Config(grid_shape=scenarios.SCENARIO_GRID[name], t_max=4.0)
     params = make_params()
-    worlds = world_lib.scenario_batch(name, range(40, 40 + n))
+    worlds = scenarios.scenario_batch(name, range(40, 40 + n))
     keys = jax.random.split(jax.random.key(3), n)
     runs = {}
     for indexed in (True, False):

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from goflock_jax import apf, metrics, perception
+from goflock_jax import geometry, metrics, numerics, perception, registry
 from goflock_jax import raycast_depth as rd
 from goflock_jax import world as world_lib
 from goflock_jax.params import CONTROLLERS, Config, make_params
@@ -160,7 +160,7 @@ def _apf_value_and_grads(controller, temperature):
     cfg = Config(controller=controller, n_neighbours=M - 1, smooth_temperature=temperature)
 
     def speed2(params, pos, vel, percepts, goal):
-        v = apf.flock_velocities(params, controller, M - 1, pos, vel, percepts, goal, cfg=cfg)
+        v = registry.flock_velocities(params, controller, M - 1, pos, vel, percepts, goal, cfg=cfg)
         return jnp.sum(v * v), v
 
     grad = jax.value_and_grad(speed2, argnums=(0, 1, 2), has_aux=True)
@@ -231,7 +231,7 @@ def scenes(draw):
         kind = draw(st.sampled_from(["surface", "copy", "free"]))
         p = np.array(draw(st.tuples(*[st.floats(0, 1)] * 3))) * (hi - lo) + lo
         if kind == "surface":  # the nearest obstacle point of a random point: on a surface
-            p = np.asarray(world_lib.nearest_obstacle_point(w, jnp.asarray(p, jnp.float32))[0])
+            p = np.asarray(geometry.nearest_obstacle_point(w, jnp.asarray(p, jnp.float32))[0])
         elif kind == "copy" and agents:
             p = agents[-1]
         agents.append(np.clip(p, lo, hi))
@@ -249,7 +249,7 @@ def _known_pipeline(params, world, pos):
     def speed2(pos):
         known = perception.build_known_map(params, P_CFG, world)
         percepts = perception.flock_percepts(P_CFG, world, known, pos)
-        v = apf.flock_velocities(params, "goflock", M - 1, pos, jnp.zeros_like(pos), percepts,
+        v = registry.flock_velocities(params, "goflock", M - 1, pos, jnp.zeros_like(pos), percepts,
                                  world.goal, cfg=P_CFG)  # fmt: skip
         return jnp.sum(v * v), (percepts, known.dist, v)
 
@@ -301,7 +301,7 @@ def _metrics_and_grads(pos, vel, active, starts, goal):
         traj = Trajectory(
             pos=pos, vel=vel, active=active,
             min_interagent=jax.vmap(lambda p: jnp.min(jnp.where(
-                jnp.eye(M, dtype=bool), jnp.inf, apf.safe_norm(p[:, None] - p[None]))))(pos),
+                jnp.eye(M, dtype=bool), jnp.inf, numerics.safe_norm(p[:, None] - p[None]))))(pos),
             min_obstacle=jnp.ones(T), w1=pos, planner_converged=jnp.array(True),
         )  # fmt: skip
         m = metrics.run_metrics(M_CFG, traj, starts, goal)

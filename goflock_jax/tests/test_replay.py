@@ -9,8 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from goflock_jax import cli, experiment, replay, video
-from goflock_jax import world as world_lib
+from goflock_jax import cli, experiment, geometry, replay, video
 from goflock_jax.params import Config, make_params
 from goflock_jax.raycast_depth import Camera
 
@@ -93,7 +92,7 @@ def test_detail_loop_is_the_flight_and_its_images_show_the_world(depth_study):
             z = det.depth[k, i]
             ok = np.isfinite(z)
             pts = det.camera_pos[k, i] + (z[ok, None] * rays[ok]) @ det.camera_rot[k, i].T
-            sd = world_lib.np_signed_distance(flight.world, pts)
+            sd = geometry.np_signed_distance(flight.world, pts)
             assert np.all(np.abs(sd) < 2e-3), np.abs(sd).max()
             n_valid += int(ok.sum())
     assert n_valid > 100  # the wall is in view

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from scipy import optimize
 from scipy.spatial import Delaunay, cKDTree
 
+from goflock_jax import geometry, scenarios
 from goflock_jax import world as W
 from goflock_jax.types import replace
 
@@ -180,7 +181,7 @@ def ref_sphere_sd(p, c, r):
 # ------------------------------------------------------------------------------------------
 
 BOUNDS = [[-20.0, -20.0, -20.0], [20.0, 20.0, 20.0]]
-RASTERIZE = jax.jit(W.rasterize, static_argnums=3)
+RASTERIZE = jax.jit(geometry.rasterize, static_argnums=3)
 
 
 def one_world(boxes=(), cylinders=(), ellipsoids=(), capacity=None):
@@ -191,12 +192,12 @@ def one_world(boxes=(), cylinders=(), ellipsoids=(), capacity=None):
 
 
 def batched_sd(world, pts):
-    f = jax.jit(jax.vmap(lambda p: W.signed_distance(world, p)))
+    f = jax.jit(jax.vmap(lambda p: geometry.signed_distance(world, p)))
     return np.asarray(f(jnp.asarray(pts, jnp.float32)), np.float64)
 
 
 def batched_nearest(world, pts):
-    f = jax.jit(jax.vmap(lambda p: W.nearest_obstacle_point(world, p)))
+    f = jax.jit(jax.vmap(lambda p: geometry.nearest_obstacle_point(world, p)))
     x, d = f(jnp.asarray(pts, jnp.float32))
     return np.asarray(x, np.float64), np.asarray(d, np.float64)
 
@@ -326,16 +327,16 @@ def test_union_min_and_padding_ignored():
         [ell_sd_brentq(p, np.array(ELL["center"]), np.array(ELL["radii"])) for p in pts],
     ])  # fmt: skip
     np.testing.assert_allclose(batched_sd(w, pts), ref, atol=2e-5)
-    np.testing.assert_allclose(W.np_signed_distance(w, pts), ref, atol=1e-6)
+    np.testing.assert_allclose(geometry.np_signed_distance(w, pts), ref, atol=1e-6)
 
 
 def test_empty_world_is_far():
     w = one_world()
     p = jnp.array([1.0, 2.0, 3.0])
     x, d = batched_nearest(w, p[None])
-    assert d[0] == W.FAR and x[0, 0] > 1e5 and batched_sd(w, p[None])[0] == W.FAR
-    w3, w4, dist = jax.jit(lambda a, b: W.segment_obstacle_closest(w, a, b, 8))(p, p + 1.0)
-    assert float(dist) == W.FAR and np.all(np.isfinite(np.asarray(w3)))
+    assert d[0] == geometry.FAR and x[0, 0] > 1e5 and batched_sd(w, p[None])[0] == geometry.FAR
+    w3, w4, dist = jax.jit(lambda a, b: geometry.segment_obstacle_closest(w, a, b, 8))(p, p + 1.0)
+    assert float(dist) == geometry.FAR and np.all(np.isfinite(np.asarray(w3)))
     grid = RASTERIZE(w, jnp.zeros(3), 1.0, (3, 3, 3), 0.5)
     assert not np.asarray(grid).any()
 
@@ -344,7 +345,7 @@ def test_gradients_finite_at_degenerate_points_and_match_fd():
     w = one_world(
         boxes=[BOX], cylinders=[CYL], ellipsoids=[ELL, dict(center=[4.0, 4, 4], radii=[1.0, 1, 1])]
     )
-    grad = jax.jit(jax.grad(lambda p: W.signed_distance(w, p)))
+    grad = jax.jit(jax.grad(lambda p: geometry.signed_distance(w, p)))
     bc, cc, ec = np.array(BOX["center"]), np.array(CYL["center"]), np.array(ELL["center"])
     half = np.array(BOX["size"]) / 2
     corner = bc + _rot(BOX["yaw"]) @ half
@@ -356,7 +357,7 @@ def test_gradients_finite_at_degenerate_points_and_match_fd():
         assert np.all(np.isfinite(g)), (p, g)
     # gradient is the outward unit normal at generic points (finite differences)
     rng = np.random.default_rng(5)
-    f = jax.jit(lambda p: W.signed_distance(w, p))
+    f = jax.jit(lambda p: geometry.signed_distance(w, p))
     for p in points_around(rng, [0.5, 0.3, 0.8], [2.5, 2.5, 2.0], 25):
         g = np.asarray(grad(jnp.asarray(p, jnp.float32)))
         h = 1e-3
@@ -376,12 +377,12 @@ def test_jit_with_constant_world_equals_traced_world():
     pts = jnp.asarray(
         [ELL["center"], [4.0, 4, 4], BOX["center"], [0.6, 1.0, 0.5], [3.0, 3.0, 3.0]], jnp.float32
     )
-    closed = jax.jit(jax.vmap(lambda p: W.nearest_obstacle_point(w, p)))(pts)
-    traced = jax.jit(jax.vmap(W.nearest_obstacle_point, (None, 0)))(w, pts)
+    closed = jax.jit(jax.vmap(lambda p: geometry.nearest_obstacle_point(w, p)))(pts)
+    traced = jax.jit(jax.vmap(geometry.nearest_obstacle_point, (None, 0)))(w, pts)
     for i in range(len(pts)):
         np.testing.assert_allclose(closed[0][i], traced[0][i], atol=1e-6)
-    g_closed = jax.jit(jax.vmap(jax.grad(lambda p: W.signed_distance(w, p))))(pts)
-    g_traced = jax.jit(jax.vmap(jax.grad(W.signed_distance, 1), (None, 0)))(w, pts)
+    g_closed = jax.jit(jax.vmap(jax.grad(lambda p: geometry.signed_distance(w, p))))(pts)
+    g_traced = jax.jit(jax.vmap(jax.grad(geometry.signed_distance, 1), (None, 0)))(w, pts)
     np.testing.assert_allclose(g_closed, g_traced, atol=1e-6)
     assert np.all(np.linalg.norm(np.asarray(g_closed), axis=1) > 0.99)
 
@@ -401,7 +402,7 @@ def test_nearest_point_in_mixed_world_is_brute_force_nearest():
     x, d = batched_nearest(w, pts)
     np.testing.assert_allclose(d, dist, atol=0.02)
     np.testing.assert_allclose(np.linalg.norm(x - pts, axis=1), d, atol=2e-5)
-    assert np.all(np.abs(W.np_signed_distance(w, x)) < 2e-5)
+    assert np.all(np.abs(geometry.np_signed_distance(w, x)) < 2e-5)
     np.testing.assert_allclose(x, surf[k], atol=0.05)
 
 
@@ -426,7 +427,7 @@ def _seg_world_ref_sd(p):
 def test_segment_obstacle_closest_vs_brute_force():
     rng = np.random.default_rng(7)
     w = one_world(boxes=[BOX], cylinders=[CYL], ellipsoids=[SPHERE])
-    f = jax.jit(jax.vmap(lambda a, b: W.segment_obstacle_closest(w, a, b, 32)))
+    f = jax.jit(jax.vmap(lambda a, b: geometry.segment_obstacle_closest(w, a, b, 32)))
     a = rng.uniform([-5, -5, -1], [5, 5, 3], (40, 3))
     b = rng.uniform([-5, -5, -1], [5, 5, 3], (40, 3))
     b[0] = a[0]  # degenerate segment
@@ -475,7 +476,7 @@ def test_rasterize_vs_numpy_loop():
     clear = margin > 1e-4
     np.testing.assert_array_equal(occ[clear], ref[clear])
     assert 0.05 < ref.mean() < 0.6
-    np.testing.assert_array_equal(np.asarray(W.known_grid_origin(w)), BOUNDS[0])
+    np.testing.assert_array_equal(np.asarray(geometry.known_grid_origin(w)), BOUNDS[0])
 
 
 # ------------------------------------------------------------------------------------------
@@ -485,11 +486,11 @@ def test_rasterize_vs_numpy_loop():
 
 def test_make_world_padding_and_capacity():
     w = one_world(boxes=[BOX], cylinders=[CYL], capacity=(3, 2, 4))
-    assert W.world_capacity(w) == (3, 2, 4)
+    assert w.capacity == (3, 2, 4)
     assert w.box_mask.tolist() == [True, False, False] and not np.asarray(w.ell_mask).any()
     assert np.all(np.asarray(w.box_center)[1:] == W.PAD_CENTER)
     assert np.all(np.asarray(w.ell_radii) > 0) and w.box_center.dtype == jnp.float32
-    assert W.world_capacity(one_world()) == (1, 1, 1)
+    assert one_world().capacity == (1, 1, 1)
     with pytest.raises(ValueError, match="capacity for boxes"):
         one_world(boxes=[BOX, BOX], capacity=(1, 1, 1))
 
@@ -503,14 +504,14 @@ def test_stack_worlds_pads_and_vmaps():
         ),
     ]
     batch = W.stack_worlds(ws)
-    assert W.world_capacity(batch) == (1, 2, 3) and batch.starts.shape == (3, 1, 3)
+    assert batch.capacity == (1, 2, 3) and batch.starts.shape == (3, 1, 3)
     pts = jnp.asarray(np.random.default_rng(8).uniform(-3, 3, (3, 3)), jnp.float32)
-    batched = jax.jit(jax.vmap(W.signed_distance))(batch, pts)
-    f = jax.jit(W.signed_distance)  # one compile per capacity
+    batched = jax.jit(jax.vmap(geometry.signed_distance))(batch, pts)
+    f = jax.jit(geometry.signed_distance)  # one compile per capacity
     loop = [float(f(w, p)) for w, p in zip(ws, pts, strict=True)]
     np.testing.assert_allclose(batched, loop, atol=1e-6)
     back = W.unstack_worlds(batch)
-    assert len(back) == 3 and W.world_capacity(back[0]) == (1, 2, 3)
+    assert len(back) == 3 and back[0].capacity == (1, 2, 3)
     np.testing.assert_array_equal(
         np.asarray(W.world_at(batch, 2).ell_center), np.asarray(ws[2].ell_center)
     )
@@ -536,7 +537,7 @@ def test_json_round_trip_exact(tmp_path):
     path = tmp_path / "w.json"
     path.write_text(json.dumps(_sample_dict()))
     w = W.load_world(path, capacity=(4, 3, 2))
-    assert W.world_capacity(w) == (4, 3, 2)
+    assert w.capacity == (4, 3, 2)
     W.save_world(w, tmp_path / "w2.json")
     saved = json.loads((tmp_path / "w2.json").read_text())
     assert saved == _sample_dict()  # shortest float32 decimals: the original text values
@@ -659,15 +660,15 @@ def _arrays(w):
     return {k: np.asarray(getattr(w, k)) for k in W._fields()}
 
 
-@pytest.mark.parametrize("name", list(W.SCENARIOS))
+@pytest.mark.parametrize("name", list(scenarios.SCENARIOS))
 def test_generators_deterministic_fixed_capacity_valid(name):
-    gen = W.SCENARIOS[name]
+    gen = scenarios.SCENARIOS[name]
     a, b, c = gen(3), gen(3), gen(4)
     for k, v in _arrays(a).items():
         np.testing.assert_array_equal(v, _arrays(b)[k])
     assert not np.array_equal(np.asarray(a.starts), np.asarray(c.starts))
-    caps = {W.world_capacity(gen(s)) for s in range(4)}
-    assert caps == {W.SCENARIO_CAPACITY[name]}
+    caps = {gen(s).capacity for s in range(4)}
+    assert caps == {scenarios.SCENARIO_CAPACITY[name]}
     W.validate_world(c)
     # a JAX key works as a seed and is deterministic too
     k1, k2 = gen(jax.random.key(7)), gen(jax.random.PRNGKey(7))
@@ -675,7 +676,7 @@ def test_generators_deterministic_fixed_capacity_valid(name):
     W.validate_world(k2)
     # bounds: the known-map grid covers them at 0.5 m; all but the forest fit 56 x 32 x 6 m
     ext = np.asarray(a.bounds[1] - a.bounds[0])
-    shape = W.SCENARIO_GRID[name]
+    shape = scenarios.SCENARIO_GRID[name]
     assert np.all(np.array(shape) * 0.5 >= ext - 1e-6) and np.all(np.array(shape) * 0.5 < ext + 0.5)
     if name != "forest":
         assert np.all(ext <= np.array([56.0, 32.0, 6.0]))
@@ -690,7 +691,10 @@ def test_generators_deterministic_fixed_capacity_valid(name):
 
 
 def test_wall_and_pillar_block_the_direct_line():
-    for gen, (sx, sy) in [(W.wall, (0.5, 5.0)), (W.pillar, (W.PILLAR_SIDE, W.PILLAR_SIDE))]:
+    for gen, (sx, sy) in [
+        (scenarios.wall, (0.5, 5.0)),
+        (scenarios.pillar, (scenarios.PILLAR_SIDE, scenarios.PILLAR_SIDE)),
+    ]:
         for seed in range(5):
             w = gen(seed)
             centroid, goal = np.asarray(w.starts).mean(0), np.asarray(w.goal)
@@ -698,7 +702,7 @@ def test_wall_and_pillar_block_the_direct_line():
             assert 8.0 < float(w.box_center[0, 0]) - centroid[0] < 12.0
             assert 8.0 < goal[0] - float(w.box_center[0, 0]) < 12.0
             line = centroid + np.linspace(0, 1, 400)[:, None] * (goal - centroid)
-            assert W.np_signed_distance(w, line).min() < 0, (gen.__name__, seed)
+            assert geometry.np_signed_distance(w, line).min() < 0, (gen.__name__, seed)
 
 
 def _outlines_2d(w, canopy=False):
@@ -709,7 +713,7 @@ def _outlines_2d(w, canopy=False):
     if canopy:
         for i in np.flatnonzero(w.ell_mask):
             c, e = np.asarray(w.ell_center[i]), np.asarray(w.ell_radii[i])
-            if c[2] >= W.CANOPY_MIN_Z:
+            if c[2] >= scenarios.CANOPY_MIN_Z:
                 out.append(c[:2] + e[:2] * circle)
         return out
     for i in np.flatnonzero(w.box_mask):
@@ -752,7 +756,7 @@ def test_pillars_gap_statistics():
     generator's bounding circles) >= the 2.5 m minimum; typical gap about 3 m."""
     gaps, counts = [], []
     for seed in range(4):
-        w = W.pillars(seed)
+        w = scenarios.pillars(seed)
         nb, nc = int(w.box_mask.sum()), int(w.cyl_mask.sum())
         counts.append((nb, nc))
         assert 0.3 < nb / (nb + nc) < 0.7
@@ -763,7 +767,7 @@ def test_pillars_gap_statistics():
         gaps.append(_nn_gaps(_outlines_2d(w)))
     g = np.concatenate(gaps)
     # docs/results/pillars_gaps.md (seeds 0-99): min 2.50, median 2.87, mean 2.98, max 5.41 m
-    assert g.min() >= W.PILLARS_MIN_GAP - 0.01, g.min()
+    assert g.min() >= scenarios.PILLARS_MIN_GAP - 0.01, g.min()
     assert 2.6 < np.median(g) < 3.2 and 2.7 < g.mean() < 3.3, np.percentile(g, [0, 50, 100])
     assert np.mean(g <= 3.5) > 0.8
     assert all(30 <= nb + nc <= 64 for nb, nc in counts)
@@ -774,7 +778,7 @@ def test_pillars_gaps_script_agrees_with_dense_outlines():
     from goflock_jax.sweeps import pillars_gaps
 
     for seed, layout in ((0, "random"), (1, "lattice")):
-        w = W.pillars(seed, layout=layout)
+        w = scenarios.pillars(seed, layout=layout)
         np.testing.assert_allclose(
             pillars_gaps.nearest_gaps(w), _nn_gaps(_outlines_2d(w)), atol=0.01
         )
@@ -783,42 +787,40 @@ def test_pillars_gaps_script_agrees_with_dense_outlines():
 def test_pillars_random_is_a_poisson_disk_field():
     """Centres inside the field, bounding circles >= 2 m + 2.5 m apart; the same seed gives the
     same field, another seed another one; fixed capacity; the lattice layout stays available."""
-    w = W.pillars(7)
+    w = scenarios.pillars(7)
     c = np.concatenate([np.asarray(w.box_center)[np.asarray(w.box_mask), :2],
                         np.asarray(w.cyl_center)[np.asarray(w.cyl_mask)]])  # fmt: skip
     d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c)) * 1e9
-    assert d.min() >= W.PILLAR_DIAGONAL + W.PILLARS_MIN_GAP - 1e-5
+    assert d.min() >= scenarios.PILLAR_DIAGONAL + scenarios.PILLARS_MIN_GAP - 1e-5
     assert np.all((c[:, 0] >= 12) & (c[:, 0] <= 42) & (np.abs(c[:, 1]) <= 15))
-    again = W.pillars(7)
+    again = scenarios.pillars(7)
     for name in W._fields():
         np.testing.assert_array_equal(
             np.asarray(getattr(w, name)), np.asarray(getattr(again, name))
         )
-    assert not np.array_equal(np.asarray(W.pillars(8).cyl_center), np.asarray(w.cyl_center))
+    assert not np.array_equal(np.asarray(scenarios.pillars(8).cyl_center), np.asarray(w.cyl_center))
     assert (
-        W.world_capacity(w)
-        == W.PILLARS_CAPACITY
-        == W.world_capacity(W.pillars(7, layout="lattice"))
+        w.capacity == scenarios.PILLARS_CAPACITY == scenarios.pillars(7, layout="lattice").capacity
     )
     # The lattice: ~40 obstacles on rows 4.5 m apart along x (5.2 m · √3/2), ±0.5 m jitter.
-    lat = W.pillars(7, layout="lattice")
+    lat = scenarios.pillars(7, layout="lattice")
     assert 36 <= int(lat.box_mask.sum() + lat.cyl_mask.sum()) <= 44
     with pytest.raises(ValueError, match="layout"):
-        W.pillars(0, layout="hex")
+        scenarios.pillars(0, layout="hex")
     # every pillar world is valid (starts clear of obstacles, goal inside the bounds)
     for seed in range(3):
-        W.validate_world(W.pillars(seed))
+        W.validate_world(scenarios.pillars(seed))
 
 
 def test_start_formations():
     """planar: one altitude layer (±0.2 m); cluster3d: the centre and 8 corners of a cube whose
     body diagonal is 2 x spacing, so every drone is `spacing` from the central one."""
-    off = W.bcc_offsets(9, 2.75)
+    off = scenarios.bcc_offsets(9, 2.75)
     a = 2 * 2.75 / math.sqrt(3)
     np.testing.assert_allclose(off[0], 0.0, atol=1e-12)
     np.testing.assert_allclose(np.sort(np.abs(off[1:]), axis=0), np.full((8, 3), a / 2))
     np.testing.assert_allclose(np.linalg.norm(off[1:], axis=1), 2.75)
-    for gen in (W.wall, W.pillar, W.pillars, W.forest):
+    for gen in (scenarios.wall, scenarios.pillar, scenarios.pillars, scenarios.forest):
         flat, cube = gen(3), gen(3, formation="cluster3d")
         z_flat, z_cube = np.asarray(flat.starts)[:, 2], np.asarray(cube.starts)[:, 2]
         assert np.ptp(z_flat) <= 0.4 + 1e-6
@@ -829,36 +831,36 @@ def test_start_formations():
         W.validate_world(cube)
         np.testing.assert_array_equal(np.asarray(cube.goal), np.asarray(flat.goal))
     with pytest.raises(ValueError, match="formation"):
-        W.wall(0, formation="sphere")
+        scenarios.wall(0, formation="sphere")
 
 
 def _canopy_cover(w, cell=0.1):
-    xs = np.arange(*W.FOREST_AREA_X, cell) + cell / 2
-    ys = np.arange(*W.FOREST_AREA_Y, cell) + cell / 2
+    xs = np.arange(*scenarios.FOREST_AREA_X, cell) + cell / 2
+    ys = np.arange(*scenarios.FOREST_AREA_Y, cell) + cell / 2
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     covered = np.zeros(X.shape, bool)
     for i in np.flatnonzero(w.ell_mask):
         c, e = np.asarray(w.ell_center[i]), np.asarray(w.ell_radii[i])
-        if c[2] >= W.CANOPY_MIN_Z:
+        if c[2] >= scenarios.CANOPY_MIN_Z:
             covered |= ((X - c[0]) / e[0]) ** 2 + ((Y - c[1]) / e[1]) ** 2 < 1
     return covered.mean()
 
 
 @pytest.mark.parametrize("layout", [0, 1])
 def test_forest_cover_gaps_and_layout(layout):
-    w = W.forest(0, layout=layout)
-    other = W.forest(5, layout=layout)
+    w = scenarios.forest(0, layout=layout)
+    other = scenarios.forest(5, layout=layout)
     # the layout fixes the obstacles, the seed the starts and goal
     for k in ["cyl_center", "cyl_radius", "cyl_z", "ell_center", "ell_radii", "box_center"]:
         np.testing.assert_array_equal(np.asarray(getattr(w, k)), np.asarray(getattr(other, k)))
     assert not np.array_equal(np.asarray(w.starts), np.asarray(other.starts))
     assert not np.array_equal(
-        np.asarray(w.cyl_center), np.asarray(W.forest(0, layout=1 - layout).cyl_center)
+        np.asarray(w.cyl_center), np.asarray(scenarios.forest(0, layout=1 - layout).cyl_center)
     )
     cover = _canopy_cover(w)
     assert 0.17 < cover < 0.33, cover  # measured: 0.239 (layout 0), 0.255 (layout 1)
     # cross-check on a rasterised slab of canopy heights: a column is covered when any voxel is
-    origin = jnp.array([W.FOREST_AREA_X[0], W.FOREST_AREA_Y[0], 4.0])
+    origin = jnp.array([scenarios.FOREST_AREA_X[0], scenarios.FOREST_AREA_Y[0], 4.0])
     occ = RASTERIZE(w, origin, 0.5, (80, 60, 20), 0.0)
     assert abs(float(np.asarray(occ).any(-1).mean()) - cover) < 0.05
     dg = _delaunay_gaps(_outlines_2d(w, canopy=True))
@@ -867,7 +869,7 @@ def test_forest_cover_gaps_and_layout(layout):
     # canopies, trunks, bushes and ground within the stated ranges
     ell = np.asarray(w.ell_radii)[np.asarray(w.ell_mask)]
     ctr = np.asarray(w.ell_center)[np.asarray(w.ell_mask)]
-    can = ctr[:, 2] >= W.CANOPY_MIN_Z
+    can = ctr[:, 2] >= scenarios.CANOPY_MIN_Z
     assert np.all((ell[can, :2] >= 1.2) & (ell[can, :2] <= 2.5)) and np.all(
         (ell[can, 2] >= 1.5) & (ell[can, 2] <= 3)
     )
@@ -879,8 +881,8 @@ def test_forest_cover_gaps_and_layout(layout):
     for seed in range(4):
         z = np.concatenate(
             [
-                np.asarray(W.forest(seed, layout).starts)[:, 2],
-                [float(W.forest(seed, layout).goal[2])],
+                np.asarray(scenarios.forest(seed, layout).starts)[:, 2],
+                [float(scenarios.forest(seed, layout).goal[2])],
             ]
         )
         assert np.all((z >= 3.0) & (z <= 12.0))
