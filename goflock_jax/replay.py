@@ -382,7 +382,7 @@ def write_recording(flight: Flight, path: str | Path) -> Detail:
         raise ValueError(f"--rerun {path}: the recording must end in .rrd")
     require_viz("rerun")
     det = detail(flight)
-    rerun_log.record(flight, det, path)
+    rerun_log.record(flight, det, time_series(flight), path)
     return det
 
 

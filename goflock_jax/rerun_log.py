@@ -132,12 +132,11 @@ def _blueprint(world: dict, m: int, depth: bool):
     return blueprint
 
 
-def record(flight, detail, path: str | Path) -> None:
+def record(flight, detail, series: dict[str, np.ndarray], path: str | Path) -> None:
     """Write the Rerun recording of ``flight`` (replay.Flight) with its ``detail``
-    (replay.Detail) to ``path`` (.rrd)."""
+    (replay.Detail) and metric ``series`` (replay.time_series: "D", "CS" per tick) to ``path``
+    (.rrd)."""
     import rerun as rr
-
-    from goflock_jax import replay
 
     path = Path(path)
     if path.suffix != ".rrd":
@@ -182,7 +181,6 @@ def record(flight, detail, path: str | Path) -> None:
             [m] * n
         ),
     )  # fmt: skip
-    series = replay.time_series(flight)
     for name in ("D", "CS"):
         rec.send_columns(
             f"metrics/{name}", indexes=[t_ticks], columns=rr.Scalars.columns(scalars=series[name])
