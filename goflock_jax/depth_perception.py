@@ -247,9 +247,9 @@ def integrate_projective(log_odds, origin, cell: float, depth, camera: rd.Camera
     return jnp.clip(log_odds + delta, occ_lib.L_MIN, occ_lib.L_MAX)
 
 
-def _dilate_cube3(a):
+def _dilate_cube3(a, kernels: str = "auto"):
     """Dilation of bool[X,Y,Z] by the 3x3x3 cube (separable; outside = False)."""
-    if native.available():  # the same ORs in C++ (XLA's byte-wise bool loops are slow)
+    if native.use_native(kernels):  # the same ORs in C++ (XLA's byte-wise bool loops are slow)
         return native.dilate_cube3(a)
     return _dilate_cube3_xla(a)
 
@@ -268,20 +268,20 @@ def _dilate_cube3_xla(a):
     return a
 
 
-def blocked_cells(occupied, delta, cell: float, max_cells: int) -> jax.Array:
+def blocked_cells(occupied, delta, cell: float, max_cells: int, kernels="auto") -> jax.Array:
     """Cells closer than ``delta`` (cube to cube) to an occupied cube (module docstring, 5)."""
     r = jnp.maximum(jnp.asarray(delta, jnp.float32) / cell - 0.01, 0.0)
     ball = occ_lib.inflate(occupied, r, max_radius_cells=max_cells)
-    return _dilate_cube3(ball)
+    return _dilate_cube3(ball, kernels)
 
 
-def plan_distance(free, seed, init, max_rounds: int, warm=True):
+def plan_distance(free, seed, init, max_rounds: int, warm=True, kernels="auto"):
     """Wavefront from ``seed`` f32[X,Y,Z] on ``free``, sweep rounds started from ``init`` (an
     achievable upper bound, e.g. +inf or a valid previous field); ``warm`` bool[]: ``init`` is
     a previous field (else +inf: no convergence test before the first round); returns
     (dist, converged, rounds)."""
     free = free | jnp.isfinite(seed)
-    return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds, check_init=warm)
+    return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds, warm, kernels)
 
 
 def los_samples(cfg: Config) -> int:
@@ -365,7 +365,7 @@ def _plan_inputs(params, cfg: Config, world: World, origin, log_odds, goal_seed,
     occupied = log_odds > 0.0
     # 5. inflation
     delta = jax.lax.stop_gradient(params.delta)
-    free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells)
+    free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells, cfg.kernels)
     # 6. = grid_astar.goal_seed(shape, goal_cell, free): a goal in the window seeds its cell
     # even if blocked, boundary seeds only where free
     goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cell)
@@ -384,7 +384,9 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     goal = world.goal.astype(jnp.float32)
     goal_cell = grid_astar.world_to_cell(goal, origin, cell)
     agent_cell = grid_astar.world_to_cell(p, origin, cell)
-    plan = grid_astar.select_w1(free, dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg))
+    plan = grid_astar.select_w1(
+        free, dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg), kernels=cfg.kernels
+    )
     in_range = jnp.sum((goal - p) ** 2) <= cfg.camera.far**2
     goal_visible = plan.goal_visible & in_range
     w1 = jnp.where(plan.goal_visible, goal, grid_astar.cell_to_world(plan.w1_cell, origin, cell))
@@ -392,8 +394,9 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     # most a quarter (occupancy.nearest_and_segment; the same answer either way).
     max_columns = cfg.map_shape[0] * cfg.map_shape[1] // 4
     near, seg = occ_lib.nearest_and_segment(
-        occupied, origin, cell, p, w1, cfg.segment_samples, max_columns=max_columns
-    )
+        occupied, origin, cell, p, w1, cfg.segment_samples, max_columns=max_columns,
+        kernels=cfg.kernels,
+    )  # fmt: skip
     return Percept(w1=w1, w2=near.point, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
 
 
@@ -426,9 +429,9 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     # the pure-JAX sweeps go one drone after another (under vmap each would run as many rounds
     # as the slowest).
     def solve(fr, s, i, w):
-        return plan_distance(fr, s, i, cfg.wavefront_rounds, w)
+        return plan_distance(fr, s, i, cfg.wavefront_rounds, w, cfg.kernels)
 
-    if native.available():
+    if native.use_native(cfg.kernels):
         dist, converged, rounds = jax.vmap(solve)(free, seed, init_d, warm)
     else:
         dist, converged, rounds = jax.lax.map(lambda x: solve(*x), (free, seed, init_d, warm))

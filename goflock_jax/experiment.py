@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from goflock_jax import metrics, parallel, scenarios
+from goflock_jax import metrics, native, parallel, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta, check_grid
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
@@ -191,6 +191,10 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
         validate_config(dataclasses.replace(study.cfg, controller=c))
     if study.runs < 1 or study.chunk < 1:
         raise ValueError(f"runs = {study.runs} and chunk = {study.chunk} must be integers >= 1")
+    # Decided once for the whole study (and recorded in study.json's config): every chunk and
+    # controller traces with the same kernels.
+    kernels = native.resolve(study.cfg.kernels)
+    study = dataclasses.replace(study, cfg=dataclasses.replace(study.cfg, kernels=kernels))
     n_devices = len(parallel.local_devices(study.devices))
     source = ScenarioSource(study)
     first, first_name = source.world(0)
@@ -206,8 +210,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     if resume and study_json.exists():
         # Run r is the same whatever the total, so a resumed study may ask for more runs.
         previous = json.loads(study_json.read_text())
-        same = {k: v for k, v in json.loads(json.dumps(description)).items() if k != "runs"}
-        if {k: v for k, v in previous.items() if k != "runs"} != same:
+        if _resumable(previous) != _resumable(json.loads(json.dumps(description))):
             raise ValueError(f"--resume: {study_json} describes a different study; use a new --out")
     elif runs_csv.exists() and not resume:
         runs_csv.unlink()
@@ -260,6 +263,15 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
         summary["devices"] = n_devices
         _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _resumable(description: dict) -> dict:
+    """What a resumed study must share with the first: everything but the number of runs
+    (run r is the same whatever the total) and the kernels (native and xla give the same
+    numbers bit for bit)."""
+    same = {k: v for k, v in description.items() if k != "runs"}
+    same["config"] = {k: v for k, v in same.get("config", {}).items() if k != "kernels"}
+    return same
 
 
 def check_writable(folder: Path) -> None:

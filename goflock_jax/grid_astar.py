@@ -198,7 +198,7 @@ def bellman_relax(d, free, seed):
     return jnp.where(free, jnp.minimum(jnp.minimum(d, seed), cand), INF)
 
 
-def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True):
+def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True, kernels="auto"):
     """Slab-sweep rounds from ``min(seed, init)`` until :func:`bellman_relax` changes nothing.
 
     free bool[X,Y,Z] (cells with a finite seed must already be free), seed f32[X,Y,Z],
@@ -207,9 +207,10 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init=True):
     (bool or bool[]): test ``min(seed, init)`` before the first round; pass False when it cannot
     be the solution (a cold start), which saves one relaxation (under ``vmap`` a traced flag
     saves nothing: both branches run). Returns (dist, converged bool[], rounds int32[]: sweep
-    rounds run, 0 when ``init`` already was the solution).
+    rounds run, 0 when ``init`` already was the solution). ``kernels``: "native" (the C++
+    kernel), "xla" (pure JAX) or "auto" (``native.resolve``).
     """
-    if native.available():
+    if native.use_native(kernels):
         # Same algorithm, same floats, compiled C++ (goflock_jax.native): bit-equal, faster;
         # no gradient flows through it (its inputs are stop-gradient-ed).
         return native.sweep_to_fixed_point(free, seed, init, max_rounds, check_init)
@@ -243,7 +244,9 @@ def _sweep_to_fixed_point_xla(free, seed, init, max_rounds: int, check_init=True
     return lax.while_loop(cond, body, (d, converged, jnp.int32(0)))
 
 
-def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResult:
+def wavefront_from_seeds(
+    free, seed_cost, max_rounds: int = 32, kernels: str = "auto"
+) -> WavefrontResult:
     """Multi-source wavefront: ``dist = min over seeds s of (seed_cost[s] + path length s→cell)``.
 
     free       bool[X,Y,Z]
@@ -251,18 +254,19 @@ def wavefront_from_seeds(free, seed_cost, max_rounds: int = 32) -> WavefrontResu
                             treated as free (so a goal inside an inflated obstacle still seeds)
     max_rounds static cap on sweep rounds (each round = 6 directional slab sweeps; typical
                clutter needs 1-4 rounds)
+    kernels    "native" | "xla" | "auto" (see :func:`sweep_to_fixed_point`)
 
     Returns :class:`WavefrontResult`; ``dist`` is exact to float32 rounding when ``converged``.
     """
     seed = jnp.asarray(seed_cost, jnp.float32)
     free = jnp.asarray(free, bool) | jnp.isfinite(seed)
     d, converged, rounds = sweep_to_fixed_point(
-        free, seed, jnp.full(free.shape, INF), max_rounds, check_init=False
+        free, seed, jnp.full(free.shape, INF), max_rounds, check_init=False, kernels=kernels
     )
     return WavefrontResult(dist=d, converged=converged, rounds=rounds)
 
 
-def wavefront(free, goal, max_rounds: int = 32):
+def wavefront(free, goal, max_rounds: int = 32, kernels: str = "auto"):
     """Distance field to one goal cell: ``f32[X,Y,Z]`` path lengths in cell units.
 
     free  bool[X,Y,Z];  goal  int[3] cell index (must be inside the grid).
@@ -272,7 +276,7 @@ def wavefront(free, goal, max_rounds: int = 32):
     free = jnp.asarray(free, bool)
     goal = jnp.asarray(goal, jnp.int32)
     seed = jnp.full(free.shape, INF, jnp.float32).at[goal[0], goal[1], goal[2]].set(0.0)
-    return wavefront_from_seeds(free, seed, max_rounds).dist
+    return wavefront_from_seeds(free, seed, max_rounds, kernels).dist
 
 
 def wavefront_jacobi(free, seed_cost, max_iters: int = 512) -> WavefrontResult:
@@ -393,7 +397,7 @@ def _escape_step(dpad, c):
     return jnp.where(jnp.isfinite(score[k]), nbr[k], c)
 
 
-def descend_path(dist, start, n_steps: int):
+def descend_path(dist, start, n_steps: int, kernels: str = "auto"):
     """Descent path ``int32[n_steps+1, 3]`` down ``dist: f32[X,Y,Z]`` from cell ``start: int[3]``.
 
     path[0] = start. Each step moves to the 26-neighbour minimising ``dist[nbr] + step_cost``
@@ -404,7 +408,7 @@ def descend_path(dist, start, n_steps: int):
     """
     if n_steps < 1:
         raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
-    if native.available():  # the same steps in C++ (goflock_jax.native), stopping when stopped
+    if native.use_native(kernels):  # the same steps in C++, stopping when stopped
         return native.descend_path(dist, start, n_steps)
     return _descend_path_xla(dist, start, n_steps)
 
@@ -471,6 +475,7 @@ def select_w1(
     n_steps: int,
     n_los_samples: int,
     skip_cells: float = 1.5,
+    kernels: str = "auto",
 ) -> W1Result:
     """Target waypoint w1 for one agent (GO-Flock perception module), in cell coordinates.
 
@@ -500,9 +505,9 @@ def select_w1(
     def los(target):
         return line_of_sight(free, agent, target, n_los_samples, skip_of(target))
 
-    path = descend_path(dist, start, n_steps)
+    path = descend_path(dist, start, n_steps, kernels)
     pathf = path.astype(jnp.float32)
-    if native.available() and n_los_samples >= 2:  # the same samples in C++, cell by cell
+    if native.use_native(kernels) and n_los_samples >= 2:  # the same samples in C++, cell by cell
         t = jnp.linspace(0.0, 1.0, n_los_samples, dtype=jnp.float32)
         hidden_goal = native.first_hidden(free, agent, goal[None], skip_of(goal)[None], t, 1)
         goal_los = hidden_goal == 1

@@ -301,7 +301,7 @@ def _first_argmin(x):
     return i * rows.shape[1] + jnp.argmin(rows[i])
 
 
-def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None):
+def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None, kernels="auto"):
     """Flat indices (v_first, v_any) of the occupied voxel nearest q[0] and of the one nearest
     any row of q f32[n,3] (ties: the lowest flat index; meaningless when nothing is occupied).
 
@@ -313,7 +313,7 @@ def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None
     over the occupied voxels only (``goflock_jax.native``; the same indices, tested).
     """
     gx, gy, gz = _axis_terms(q, origin, cell, occ.shape, surface)
-    if native.available():  # the same sums over the occupied voxels only, in C++
+    if native.use_native(kernels):  # the same sums over the occupied voxels only, in C++
         return native.nearest_voxels(occ, gx, gy, gz)
     nx, ny, nz = occ.shape
 
@@ -366,14 +366,15 @@ def _nearest_point(occ, origin, cell, p, v, surface: bool) -> Nearest:
 
 
 def nearest_occupied(
-    occ, origin, cell: float, p, surface: bool = True, max_columns: int | None = None
-) -> Nearest:
+    occ, origin, cell: float, p, surface: bool = True, max_columns: int | None = None,
+    kernels: str = "auto",
+) -> Nearest:  # fmt: skip
     """Occupied point nearest ``p`` f32[3] and its distance (see module docstring).
-    ``max_columns``: see :func:`nearest_and_segment`."""
+    ``max_columns``, ``kernels``: see :func:`nearest_and_segment`."""
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
     p = jnp.asarray(p, jnp.float32)
-    v, _ = _nearest_voxels(occ, origin, cell, p[None], surface, max_columns)
+    v, _ = _nearest_voxels(occ, origin, cell, p[None], surface, max_columns, kernels)
     return _nearest_point(occ, origin, cell, p, v, surface)
 
 
@@ -385,7 +386,7 @@ def _project_on_segment(x, a, b):
 
 def segment_nearest_occupied(
     occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
-    max_columns: int | None = None,
+    max_columns: int | None = None, kernels: str = "auto",
 ) -> SegmentNearest:  # fmt: skip
     """Occupied point w3 nearest the segment a→b, the point w4 of the segment nearest w3, and
     their distance.
@@ -395,21 +396,22 @@ def segment_nearest_occupied(
     the segment and (``surface=True``) w3 is re-clamped to the chosen cube once more. ``dist``
     is therefore never above the sampled distance and exceeds the exact one by at most half the
     sample spacing. ``surface=False``: voxels are their centres (chosen on the samples, then
-    projected exactly). ``max_columns``: see :func:`nearest_and_segment`.
+    projected exactly). ``max_columns``, ``kernels``: see :func:`nearest_and_segment`.
     """
-    return nearest_and_segment(occ, origin, cell, a, b, n_samples, surface, max_columns)[1]
+    return nearest_and_segment(occ, origin, cell, a, b, n_samples, surface, max_columns, kernels)[1]
 
 
 def nearest_and_segment(
     occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
-    max_columns: int | None = None,
+    max_columns: int | None = None, kernels: str = "auto",
 ) -> tuple[Nearest, SegmentNearest]:  # fmt: skip
     """``(nearest_occupied(occ, origin, cell, a), segment_nearest_occupied(..., a, b, ...))`` in
     one pass over the map (the segment's first sample is ``a``).
 
     ``max_columns`` (static int or None): search only the (x, y) columns holding an occupied
     voxel when there are at most that many (the same result, cheaper on sparse maps), else the
-    whole window.
+    whole window. ``kernels``: "native" (the C++ nearest-voxel search), "xla" or "auto"
+    (``native.resolve``); the same answer either way.
     """
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
@@ -417,7 +419,7 @@ def nearest_and_segment(
     b = jnp.asarray(b, jnp.float32)
     s = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32) if n_samples > 1 else jnp.zeros(1)
     q = a + s[:, None] * (b - a)  # [n,3]
-    v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns)
+    v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns, kernels)
     any_occ = any_true(occ)
     lo_v = _voxel_lo(v, occ.shape, origin, cell)
     hi_v = lo_v + cell

@@ -26,6 +26,7 @@ CONTROLLERS = (
 PERCEPTIONS = ("known", "depth")
 DYNAMICS = ("point", "quadrotor", "mjx")
 COLLISION_RESPONSES = ("stop", "pass", "contact")
+KERNELS = ("auto", "native", "xla")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +98,9 @@ class Config:
                         body-centred-cubic cluster (cluster3d), see scenarios.start_cluster
     pillars_layout      Experiment 2's field: random (Poisson-disk, scenarios.pillars) | lattice
                         (the earlier jittered hexagonal lattice)
+    kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
+                        auto (native where they load on the CPU backend, else xla); the same
+                        numbers either way, resolved once per study or rollout (native.resolve)
     """
 
     n_neighbours: int = 3
@@ -143,6 +147,7 @@ class Config:
     eq1_scaling: str = "norm"
     start_formation: str = "planar"
     pillars_layout: str = "random"
+    kernels: str = "auto"
 
     @property
     def dt(self) -> float:
@@ -253,6 +258,7 @@ SCENARIO_LOOPS = ("auto", "vmap", "map")
 _CONFIG_CHOICES = {
     "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,
     "scenario_loop": SCENARIO_LOOPS, "collision_response": COLLISION_RESPONSES,
+    "kernels": KERNELS,
 }  # fmt: skip
 
 READING_CHOICES = {

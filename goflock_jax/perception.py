@@ -60,7 +60,7 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
-    result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds)
+    result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds, cfg.kernels)
     return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
 
 
@@ -76,8 +76,9 @@ def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) ->
     agent_cell = grid_astar.world_to_cell(p_i, known.origin, cell)
     goal_cell = grid_astar.world_to_cell(world.goal, known.origin, cell)
     plan = grid_astar.select_w1(
-        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg)
-    )
+        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg),
+        kernels=cfg.kernels,
+    )  # fmt: skip
     w1 = jnp.where(
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)
     )

@@ -239,7 +239,7 @@ def _descent(cfg: Config, dist, origin, p, shape):
         grid_astar.nearest_cell(grid_astar.world_to_cell(p, origin, cfg.grid_cell)),
         0, jnp.asarray(shape, jnp.int32) - 1,
     )  # fmt: skip
-    cells = grid_astar.descend_path(dist, start, cfg.path_steps)
+    cells = grid_astar.descend_path(dist, start, cfg.path_steps, cfg.kernels)
     return grid_astar.cell_to_world(cells, origin, cfg.grid_cell)
 
 

@@ -18,6 +18,10 @@ load is serialised by a lock (threads that need the kernels at once build it onc
 only on the CPU backend; ``GOFLOCK_NATIVE=0`` turns it off. Without a compiler, with
 ``GOFLOCK_NATIVE=0``, or if the build fails or times out, a warning says why once and the
 pure-JAX path runs (same numbers, slower).
+
+Which path runs is decided once per study or rollout from ``Config.kernels`` (:func:`resolve`:
+"auto" is "native" where the library loads and the backend is the CPU, else "xla"; "native"
+where it cannot load is an error) and passed to the primitives as their ``kernels`` argument.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from goflock_jax.params import KERNELS
 
 SOURCE = pathlib.Path(__file__).with_name("wavefront.cc")
 # FFI target name -> symbol of its handler in the library
@@ -130,6 +136,7 @@ def _build(compiler: str) -> pathlib.Path:
 
 _LOAD_LOCK = threading.Lock()
 _loaded: bool | None = None  # None until the first _load()
+_why_not = ""  # why the kernels did not load (after a failed _load())
 
 
 def _load() -> bool:
@@ -144,29 +151,51 @@ def _load() -> bool:
 
 
 def _build_and_register() -> bool:
+    global _why_not
     if os.environ.get("GOFLOCK_NATIVE", "1") == "0":
-        warnings.warn(f"goflock_jax.native: GOFLOCK_NATIVE=0; {_FALLBACK}", stacklevel=4)
-        return False
-    compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
-    if compiler is None:
-        warnings.warn(
-            f"goflock_jax.native: no C++ compiler found (set CXX); {_FALLBACK}", stacklevel=4
-        )
-        return False
-    try:
-        handle = ctypes.cdll.LoadLibrary(str(_build(compiler)))
-        for target, symbol in TARGETS.items():
-            capsule = jax.ffi.pycapsule(getattr(handle, symbol))
-            jax.ffi.register_ffi_target(target, capsule, platform="cpu")
-    except Exception as err:  # any build or load failure: fall back, say why
-        warnings.warn(f"goflock_jax.native: kernel unavailable ({err}); {_FALLBACK}", stacklevel=4)
-        return False
-    return True
+        _why_not = "GOFLOCK_NATIVE=0"
+    elif not (compiler := os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")):
+        _why_not = "no C++ compiler found (set CXX)"
+    else:
+        try:
+            handle = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+            for target, symbol in TARGETS.items():
+                capsule = jax.ffi.pycapsule(getattr(handle, symbol))
+                jax.ffi.register_ffi_target(target, capsule, platform="cpu")
+            return True
+        except Exception as err:  # any build or load failure: fall back, say why
+            _why_not = f"kernel unavailable ({err})"
+    warnings.warn(f"goflock_jax.native: {_why_not}; {_FALLBACK}", stacklevel=4)
+    return False
 
 
 def available() -> bool:
     """The native planner kernel is usable for computations on the default (CPU) backend."""
     return jax.default_backend() == "cpu" and _load()
+
+
+def resolve(kernels: str) -> str:
+    """The kernels that run for ``Config.kernels``: "native" or "xla" ("auto": native where
+    :func:`available`, else xla). Raises ValueError for "native" where the library cannot be
+    used (naming why) and for an unknown name."""
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels {kernels!r}; allowed: {list(KERNELS)}")
+    if kernels == "xla":
+        return "xla"
+    if available():
+        return "native"
+    if kernels == "auto":
+        return "xla"
+    why = _why_not if jax.default_backend() == "cpu" else f"backend {jax.default_backend()!r}"
+    raise ValueError(
+        f"kernels = 'native', but the native kernels cannot run here ({why}); they run on "
+        "the CPU backend only: use kernels = 'auto' or 'xla'"
+    )
+
+
+def use_native(kernels: str) -> bool:
+    """Whether a primitive given ``kernels`` (resolved, or "auto") runs the native kernel."""
+    return resolve(kernels) == "native"
 
 
 def _constant(*xs):

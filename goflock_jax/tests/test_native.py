@@ -188,7 +188,7 @@ def test_first_hidden_equals_jax_line_of_sight():
     assert mismatches == 0
 
 
-def test_nearest_voxels_equal_jax_whole_and_listed(monkeypatch):
+def test_nearest_voxels_equal_jax_whole_and_listed():
     """Sparse maps with full-height columns (trees) and lattice-aligned queries (many ties):
     the same two voxel indices as the pure-JAX whole-window and listed-column searches."""
     from goflock_jax import occupancy as oc
@@ -210,11 +210,10 @@ def test_nearest_voxels_equal_jax_whole_and_listed(monkeypatch):
     for occ, origin, q, surface in cases:
         gx, gy, gz = oc._axis_terms(q, origin, 0.5, occ.shape, surface)
         got.append([int(v) for v in native.nearest_voxels(occ, gx, gy, gz)])
-    monkeypatch.setattr(native, "available", lambda: False)
     for (occ, origin, q, surface), g in zip(cases, got, strict=True):
         for max_columns in (None, occ.shape[0] * occ.shape[1] // 4):
             search = jax.jit(lambda o, q, org=origin, s=surface, m=max_columns:
-                             oc._nearest_voxels(o, org, 0.5, q, s, m))  # fmt: skip
+                             oc._nearest_voxels(o, org, 0.5, q, s, m, "xla"))  # fmt: skip
             assert [int(v) for v in search(occ, q)] == g
 
 
@@ -259,30 +258,32 @@ def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
     assert off.stdout.split() == ["False", value]
 
 
-def test_depth_rollout_same_with_and_without_kernels(monkeypatch):
-    """A depth-perception flight past a wall: bit for bit the same trajectory on both paths."""
+@pytest.mark.parametrize("perception", ["depth", "known"])
+def test_rollout_same_with_native_and_xla_kernels(perception):
+    """A flight past a wall with ``Config.kernels`` = "native" and = "xla": bit for bit the
+    same trajectory (depth perception: every kernel; known map: the wavefront, descent and
+    line of sight)."""
     import dataclasses
 
     from goflock_jax import sim
     from goflock_jax.tests import test_depth_perception as tdp
 
-    cfg = dataclasses.replace(tdp.CFG, t_max=2.0)
+    cfg = dataclasses.replace(tdp.CFG, t_max=2.0, perception=perception)
     world = tdp.make([tdp.wall_box(x=3.0), tdp.far_box()], tdp.STARTS, [8.0, 0.5, 2.0])
 
-    def fly():  # a fresh trace each time: the path is chosen while tracing
-        run = jax.jit(lambda w, k: sim.rollout(tdp.PARAMS, cfg, w, k))
-        return run(world, jax.random.PRNGKey(3))
+    def fly(kernels):
+        c = dataclasses.replace(cfg, kernels=kernels)
+        return jax.jit(lambda w, k: sim.rollout(tdp.PARAMS, c, w, k))(world, jax.random.PRNGKey(3))
 
-    with_kernels = fly()
-    monkeypatch.setattr(native, "available", lambda: False)
-    without = fly()
+    with_kernels = fly("native")
+    without = fly("xla")
     for a, b in zip(jax.tree.leaves(with_kernels), jax.tree.leaves(without), strict=True):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     moved = np.linalg.norm(np.asarray(with_kernels.pos[-1] - world.starts), axis=-1)
     assert np.all(moved > 0.5)
 
 
-def test_gradients_flow_around_the_kernels(monkeypatch):
+def test_gradients_flow_around_the_kernels():
     """The kernels' outputs are indices and flags: gradients of the points and distances built
     from them (w2..w4, w1) are the pure-JAX path's."""
     from goflock_jax import occupancy as oc
@@ -292,14 +293,15 @@ def test_gradients_flow_around_the_kernels(monkeypatch):
     free = ~occ
     origin = jnp.zeros(3, jnp.float32)
 
-    def loss(p):
-        near, seg = oc.nearest_and_segment(occ, origin, 0.5, p, p + jnp.array([2.0, 1.0, 0.3]))
-        dist = ga.wavefront(free, jnp.array([0, 0, 0]))
-        w1 = ga.select_w1(free, dist, p / 0.5, jnp.array([11.0, 9.0, 5.0]), 12, 40).w1_cell
+    def loss(p, kernels):
+        b = p + jnp.array([2.0, 1.0, 0.3])
+        near, seg = oc.nearest_and_segment(occ, origin, 0.5, p, b, kernels=kernels)
+        dist = ga.wavefront(free, jnp.array([0, 0, 0]), kernels=kernels)
+        goal = jnp.array([11.0, 9.0, 5.0])
+        w1 = ga.select_w1(free, dist, p / 0.5, goal, 12, 40, kernels=kernels).w1_cell
         return near.dist + seg.dist + jnp.sum(w1 * p)
 
     p = jnp.array([2.1, 2.6, 1.2], jnp.float32)
-    with_kernels = jax.grad(loss)(p)
-    monkeypatch.setattr(native, "available", lambda: False)
-    assert np.array_equal(np.asarray(jax.grad(loss)(p)), np.asarray(with_kernels))
+    with_kernels = jax.grad(loss)(p, "native")
+    assert np.array_equal(np.asarray(jax.grad(loss)(p, "xla")), np.asarray(with_kernels))
     assert np.all(np.isfinite(np.asarray(with_kernels))) and np.any(np.asarray(with_kernels) != 0)

@@ -153,3 +153,55 @@ def test_depth_study_is_the_same_without_the_kernels(tmp_path):
     assert "pure JAX" not in errs[0] and "GOFLOCK_NATIVE=0" in errs[1]
     assert csvs[0] == csvs[1]
     assert csvs[0].count("\n") == 3  # the header and both runs
+
+
+def test_kernels_resolve_as_configured(monkeypatch):
+    """Config.kernels: xla is always xla, auto is native exactly where the kernels load on the
+    CPU backend, native elsewhere is a clear error, an unknown name is rejected."""
+    import dataclasses
+
+    import jax
+
+    from goflock_jax.params import Config, validate_config
+
+    assert native.resolve("xla") == "xla"
+    assert native.resolve("auto") == ("native" if native.available() else "xla")
+    if native.available():
+        assert native.resolve("native") == "native"
+    with pytest.raises(ValueError, match="kernels 'fast'"):
+        native.resolve("fast")
+    with pytest.raises(ValueError, match="Config.kernels"):
+        validate_config(dataclasses.replace(Config(), kernels="fast"))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert not native.available()
+    assert native.resolve("auto") == "xla"
+    with pytest.raises(ValueError, match="backend 'gpu'"):
+        native.resolve("native")
+
+
+RESOLVE = (
+    "from goflock_jax import native; print(native.resolve('auto'))\n"
+    "try:\n    native.resolve('native')\nexcept ValueError as e:\n    print(e)\n"
+)
+
+
+def test_native_off_resolves_auto_to_xla_and_refuses_native(tmp_path):
+    out = subprocess.run([sys.executable, "-c", RESOLVE], capture_output=True, text=True,
+                         env=_env(tmp_path, GOFLOCK_NATIVE="0"))  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    auto, error = out.stdout.strip().splitlines()
+    assert auto == "xla"
+    assert "kernels = 'native'" in error and "GOFLOCK_NATIVE=0" in error
+
+
+def test_study_records_the_kernels_that_ran(tmp_path, world_file):
+    """study.json's config names the resolved kernels, never "auto"."""
+    import json
+
+    from goflock_jax import cli
+
+    out = tmp_path / "study"
+    args = ["run", "--world", str(world_file), "--runs", "1", "--out", str(out), "--set",
+            "t_max=0.5", "--set", "grid_cell=1.0", "--set", "kernels=xla", "--quiet"]  # fmt: skip
+    assert cli.main(args) == 0
+    assert json.loads((out / "study.json").read_text())["config"]["kernels"] == "xla"

@@ -222,11 +222,11 @@ def np_dist_many(occ, origin, cell, q, surface):
     return np.linalg.norm(q[:, None] - pt, axis=-1).min(axis=1)
 
 
-@pytest.fixture(params=["native", "jax"])
-def kernels(request, monkeypatch):
+@pytest.fixture(params=["native", "xla"])
+def kernels(request):
     """Run a test on the native kernels (where available) and on the pure-JAX path."""
-    if request.param == "jax":
-        monkeypatch.setattr(native, "available", lambda: False)
+    if request.param == "native" and not native.available():
+        pytest.skip("no native kernels here")
     return request.param
 
 
@@ -240,7 +240,7 @@ def test_nearest_occupied_equals_brute_force(surface, max_columns, kernels):
     occ = rng.random(shape) < 0.03
     assert 5 < np.any(occ, -1).sum() <= 40
     f = jax.jit(
-        lambda o, org, p, s: oc.nearest_occupied(o, org, cell, p, s, max_columns),
+        lambda o, org, p, s: oc.nearest_occupied(o, org, cell, p, s, max_columns, kernels),
         static_argnums=3,
     )
     for p in rng.uniform([-2, -3, -1], [7, 4, 4], (20, 3)):
@@ -268,7 +268,7 @@ def test_segment_nearest_occupied(max_columns, kernels):
     assert 5 < np.any(occ, -1).sum() <= 40
     f = jax.jit(
         lambda o, org, a, b, n, s: oc.segment_nearest_occupied(o, org, cell, a, b, n, s,
-                                                               max_columns),
+                                                               max_columns, kernels),
         static_argnums=(4, 5),
     )  # fmt: skip
     n = 16
@@ -299,7 +299,7 @@ def test_listed_columns_pick_the_same_voxels_as_the_whole_window(kernels):
     occ = np.zeros(shape, bool)
     occ[2::4, 1::3, 1::2] = True  # many voxels at equal distances from lattice-aligned points
     f = jax.jit(
-        lambda a, b, m: oc.nearest_and_segment(occ, origin, cell, a, b, 9, True, m),
+        lambda a, b, m: oc.nearest_and_segment(occ, origin, cell, a, b, 9, True, m, kernels),
         static_argnums=2,
     )
     rng = np.random.default_rng(3)
