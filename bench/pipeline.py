@@ -199,7 +199,7 @@ def bench_stages(scenario, batch):
         )
         res = grid_astar.select_w1(
             free, dist, grid_astar.world_to_cell(p, org, cell), goal_cell, cfg.path_steps,
-            depth_perception.los_samples(cfg),
+            grid_astar.los_samples(cfg.map_shape),
         )  # fmt: skip
         w1 = grid_astar.cell_to_world(res.w1_cell, org, cell)
         occ = lo > 0
@@ -464,7 +464,7 @@ class NumpyPipeline:
         return np.where(border & free, np.linalg.norm(g - gcell, axis=-1), np.inf)
 
     def los(self, free, a, b, skip=0.0):
-        n = depth_perception.los_samples(self.cfg)
+        n = grid_astar.los_samples(self.cfg.map_shape)
         t = np.linspace(0, 1, n)
         idx = np.floor(a + t[:, None] * (b - a) + 0.5).astype(int)
         inb = np.all((idx >= 0) & (idx < self.shape), -1)

@@ -113,9 +113,6 @@ from goflock_jax import raycast_depth as rd
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, World, pytree_dataclass
 
-VISIBILITY_MODES = ("invisible", "visible", "masked")
-HEADING_RULES = ("velocity", "goal")
-
 
 @pytree_dataclass
 class DepthMaps:
@@ -284,11 +281,6 @@ def plan_distance(free, seed, init, max_rounds: int, warm=True, kernels="auto"):
     return grid_astar.sweep_to_fixed_point(free, seed, init, max_rounds, warm, kernels)
 
 
-def los_samples(cfg: Config) -> int:
-    x, y, z = cfg.map_shape
-    return int(2 * (x * x + y * y + z * z) ** 0.5) + 2
-
-
 # ---------------------------------------------------------------------------------------------
 # Backend
 
@@ -385,7 +377,13 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     goal_cell = grid_astar.world_to_cell(goal, origin, cell)
     agent_cell = grid_astar.world_to_cell(p, origin, cell)
     plan = grid_astar.select_w1(
-        free, dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg), kernels=cfg.kernels
+        free,
+        dist,
+        agent_cell,
+        goal_cell,
+        cfg.path_steps,
+        grid_astar.los_samples(cfg.map_shape),
+        kernels=cfg.kernels,
     )
     in_range = jnp.sum((goal - p) ** 2) <= cfg.camera.far**2
     goal_visible = plan.goal_visible & in_range

@@ -346,6 +346,13 @@ def goal_seed(shape, goal_cell, free=None):
 # Line of sight
 
 
+def los_samples(shape: tuple[int, int, int]) -> int:
+    """Line-of-sight samples for a grid of ``shape`` cells: two per cell along its longest
+    diagonal (samples at most half a cell apart on any segment inside the grid)."""
+    x, y, z = shape
+    return int(2 * (x * x + y * y + z * z) ** 0.5) + 2
+
+
 def line_of_sight(free, a, b, n_samples: int, skip_start=0.0):
     """All ``n_samples`` points of the segment a→b (cell coords, ends included) are in free cells.
 

@@ -13,11 +13,15 @@ Memory per drone: 4 bytes per voxel for the map, e.g. the default planner grid
 112 x 64 x 12 = 86 016 voxels = 336 KiB (at 0.5 m: 56 m x 32 m x 6 m); 200 x 200 x 60 at 0.1 m
 = 9.2 MiB. ``integrate_depth`` needs two transient int32 count arrays of the same size.
 
-Update (OctoMap's rule, each voxel updated at most once per image): a voxel containing at least
-one valid endpoint gets ``+l_hit``; otherwise a voxel containing at least one free-space sample
-gets ``l_miss`` (negative); the result is clamped to ``[l_min, l_max]``. Free space is carved by
-sampling each valid ray from the camera at steps of ``step`` (<= half a cell by default) up to
-``free_margin`` (default one cell) before its endpoint.
+``integrate_depth``'s update (OctoMap's rule, each voxel updated at most once per image): a
+voxel containing at least one valid endpoint gets ``+l_hit``; otherwise a voxel containing at
+least one free-space sample gets ``l_miss`` (negative); the result is clamped to
+``[l_min, l_max]``. Free space is carved by sampling each valid ray from the camera at steps of
+``step`` (<= half a cell by default) up to ``free_margin`` (default one cell) before its
+endpoint. The simulator's depth perception does not run this ray sampling: it marks hits the
+same way but carves free space projectively (``depth_perception.integrate_projective``: a voxel
+whose centre projects onto a valid pixel more than a cell in front of its depth gets the miss);
+``integrate_depth`` is the ray-marching form, kept for tests and ``bench/raycast.py``.
 
 Invalid pixels (+inf: nothing in range, closer than ``near``, dropout) carve NOTHING and add no
 hit, so they never produce occupied voxels and never erase obstacles (a pixel closer than

@@ -6,8 +6,8 @@ inflated by δ, and the wavefront distance field from the goal is computed once 
 picks w1 as the farthest path point in line of sight, and takes w2/w3/w4 from the exact
 geometry.
 
-Gradient policy (DESIGN.md): every Percept is piecewise constant in position, so it is wrapped
-in ``stop_gradient``; gains influence the rollout through APF and dynamics only.
+Gradient policy (docs/architecture.md): every Percept is piecewise constant in position, so it is
+wrapped in ``stop_gradient``; gains influence the rollout through APF and dynamics only.
 """
 
 from __future__ import annotations
@@ -64,19 +64,14 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
 
 
-def los_samples(cfg: Config) -> int:
-    """Line-of-sight samples: two per cell along the grid's longest diagonal."""
-    x, y, z = cfg.grid_shape
-    return int(2 * (x * x + y * y + z * z) ** 0.5) + 2
-
-
 def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) -> Percept:
     """Percept of one agent at believed position p_i f32[3], from the known map."""
     cell = cfg.grid_cell
     agent_cell = grid_astar.world_to_cell(p_i, known.origin, cell)
     goal_cell = grid_astar.world_to_cell(world.goal, known.origin, cell)
     plan = grid_astar.select_w1(
-        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg),
+        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps,
+        grid_astar.los_samples(cfg.grid_shape),
         kernels=cfg.kernels,
     )  # fmt: skip
     w1 = jnp.where(

@@ -510,14 +510,6 @@ def quad_init(
     )
 
 
-def mjx_init(
-    n_drones: int, positions=None, yaw=0.0, *, params: QuadParams | None = None
-) -> QuadState:
-    """Same as :func:`quad_init`: both plants share :class:`QuadState` (the MJX step builds its
-    ``mjx.Data`` from it at every tick; the model has no other state: no contacts, no act)."""
-    return quad_init(n_drones, positions, yaw, params=params)
-
-
 def _with_yaw(state: QuadState, yaw_cmd) -> QuadState:
     if yaw_cmd is None:
         return state

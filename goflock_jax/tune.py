@@ -21,8 +21,8 @@ Both margins sit above the 0.30 m collision radius, so the penalty rises before 
 its gradient points away from it. All terms are smooth functions of the trajectory; the rollout
 is smooth in the gains when ``Config.smooth_temperature`` > 0 (apf.py: logistic dead band and
 eq. 5 gate, softplus for max(·,0), soft-min for eq. 3 and the φmax clamp, soft neighbour
-weights). Percepts (w1..w4, goal visibility) are ``stop_gradient`` (DESIGN.md): the gradient
-treats the waypoints as given and follows the gains through APF and dynamics. While tuning,
+weights). Percepts (w1..w4, goal visibility) are ``stop_gradient`` (docs/architecture.md): the
+gradient treats the waypoints as given and follows the gains through APF and dynamics. While tuning,
 ``collision_response`` is "pass" (or "contact" when set; never "stop": a collision would freeze
 the flock, a step the gradient cannot see) and the horizon is short (``TuneSettings.t_max``,
 20 s: the flock is then mid-way through the pillars), so every scenario runs the same number of

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 
 
 def pytree_dataclass(cls):
@@ -123,20 +122,6 @@ class Percept:
 
 
 @pytree_dataclass
-class FlockState:
-    """State of one scenario's flock.
-
-    pos   f32[M,3]  true positions
-    vel   f32[M,3]  true velocities
-    percept  Percept with leaves of shape [M, ...], refreshed at the perception rate
-    """
-
-    pos: jax.Array
-    vel: jax.Array
-    percept: Percept
-
-
-@pytree_dataclass
 class Trajectory:
     """What one rollout records, once per navigation tick (T ticks).
 
@@ -156,13 +141,3 @@ class Trajectory:
     min_obstacle: jax.Array
     w1: jax.Array
     planner_converged: jax.Array
-
-
-def as_float32_tree(tree):
-    """Cast every floating leaf to float32 (ints and bools are kept)."""
-
-    def cast(x):
-        x = jnp.asarray(x)
-        return x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x
-
-    return jax.tree_util.tree_map(cast, tree)

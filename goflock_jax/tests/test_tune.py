@@ -19,7 +19,8 @@ from goflock_jax.params import Config, load_params, make_params, validate_params
 
 # One perception period (perception_hz = 1 over a 1 s horizon): the Percept is computed once
 # from the start positions, so it does not depend on the gains and the stop-gradient policy
-# (DESIGN.md) loses nothing; the rollout is then a smooth function of every gain at T > 0.
+# (docs/architecture.md) loses nothing; the rollout is then a smooth function of every gain at
+# T > 0.
 # |N| = M - 1: the soft neighbour weights are all 1 (their threshold d_mid is stop-gradient).
 # max_accel is raised so the point mass's acceleration norm clip (a hard kink with no smooth
 # surrogate) never binds: with it binding, φmax's derivative differed from central
