@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import occupancy as oc
+from goflock_jax import occupancy as occ_lib
 from goflock_jax import raycast_depth as rd
 from goflock_jax.types import World
 
@@ -79,10 +79,10 @@ def main():
     cam = rd.Camera()
     depth = jnp.asarray(full)
     for shape, cell in [((112, 64, 12), 0.5), ((100, 100, 30), 0.2)]:
-        grids = jax.vmap(lambda o, shape=shape, cell=cell: oc.make_grid(shape, cell, o))(
+        grids = jax.vmap(lambda o, shape=shape, cell=cell: occ_lib.make_grid(shape, cell, o))(
             pos - jnp.asarray(shape, jnp.float32) * cell / 2  # window centred on each drone
         )
-        g = jax.jit(jax.vmap(lambda gr, d, p, r: oc.integrate_depth(gr, d, cam, p, r)))
+        g = jax.jit(jax.vmap(lambda gr, d, p, r: occ_lib.integrate_depth(gr, d, cam, p, r)))
         dt = timeit(g, grids, depth, pos, rot, repeats=args.repeats)
         mib = np.prod(shape) * 4 / 2**20
         print(

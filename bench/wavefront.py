@@ -60,8 +60,7 @@ def main():
     import jax.numpy as jnp
     import numpy as np
 
-    from goflock_jax import grid_astar as ga
-    from goflock_jax import native
+    from goflock_jax import grid_astar, native
 
     def make_batch(shape, b, seed):
         rng = np.random.default_rng(seed)
@@ -80,17 +79,17 @@ def main():
 
     def jax_sweeps(f, s):  # the pure-JAX slab sweeps (what runs without the native kernel)
         free = f | jnp.isfinite(s)
-        d, conv, rounds = ga._sweep_to_fixed_point_xla(
+        d, conv, rounds = grid_astar._sweep_to_fixed_point_xla(
             free, s, jnp.full(f.shape, jnp.inf), 32, False
         )
-        return ga.WavefrontResult(dist=d, converged=conv, rounds=rounds)
+        return grid_astar.WavefrontResult(dist=d, converged=conv, rounds=rounds)
 
     solvers = {}
     if native.available():
-        solvers["native"] = lambda f, s: ga.wavefront_from_seeds(f, s, 32)
+        solvers["native"] = lambda f, s: grid_astar.wavefront_from_seeds(f, s, 32)
     solvers["sweeps"] = jax_sweeps
     if not args.no_jacobi:
-        solvers["jacobi"] = lambda f, s: ga.wavefront_jacobi(f, s, 1024)
+        solvers["jacobi"] = lambda f, s: grid_astar.wavefront_jacobi(f, s, 1024)
 
     print(f"jax {jax.__version__}, device {jax.devices()[0]}, threads={args.threads or 'default'}")
     for shape_s in args.shapes.split(","):

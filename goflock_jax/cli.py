@@ -219,11 +219,11 @@ def study_from_args(args):
 
 
 def _add_tune_parser(sub) -> None:
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import tune
 
-    d = tune_lib.TuneSettings()
+    d = tune.TuneSettings()
     t = sub.add_parser("tune", help="tune the gains (gradient or evolution strategy)")
-    t.add_argument("--method", default="grad", help=f"one of {list(tune_lib.METHODS)}")
+    t.add_argument("--method", default="grad", help=f"one of {list(tune.METHODS)}")
     t.add_argument("--scenario", default=d.scenario, help="wall | pillar | pillars | forest")
     t.add_argument("--scenarios", type=int, default=d.n_scenarios, help="training scenarios")
     t.add_argument("--batch", type=int, default=d.batch, help="scenarios per step/generation")
@@ -246,7 +246,7 @@ def _add_tune_parser(sub) -> None:
     t.add_argument(
         "--estimator",
         default=e.name,
-        help=f"grad: gradient estimator, one of {list(tune_lib.ESTIMATORS)}",
+        help=f"grad: gradient estimator, one of {list(tune.ESTIMATORS)}",
     )
     t.add_argument(
         "--smooth-sigma",
@@ -279,17 +279,16 @@ def _add_tune_parser(sub) -> None:
 def tune_from_args(args):
     """(TuneSettings, initial Params, out path, holdout seed) from parsed arguments; every
     check runs here, before anything compiles."""
-    from goflock_jax import scenarios
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import scenarios, tune
 
-    if args.method not in tune_lib.METHODS:
-        raise ValueError(f"--method {args.method!r}; allowed: {list(tune_lib.METHODS)}")
+    if args.method not in tune.METHODS:
+        raise ValueError(f"--method {args.method!r}; allowed: {list(tune.METHODS)}")
     if args.scenario not in scenarios.SCENARIOS:
         allowed = sorted(scenarios.SCENARIOS)
         raise ValueError(f"--scenario {args.scenario!r}; allowed: {allowed}")
     steps = args.steps if args.steps is not None else args.generations
     if steps is None:
-        steps = tune_lib.TuneSettings.steps
+        steps = tune.TuneSettings.steps
     param_over, cfg_over = _split_settings(_parse_set(args.set))
     for name in ("grid_shape", "t_max", "smooth_temperature"):
         if name in cfg_over:
@@ -297,18 +296,18 @@ def tune_from_args(args):
     base = params_to_dict(load_params(args.params)) if args.params else {}
     initial = make_params(**{**base, **param_over})
     tuned = tuple(n.strip() for n in args.tune.split(",") if n.strip())
-    settings = tune_lib.TuneSettings(
+    settings = tune.TuneSettings(
         method=args.method, scenario=args.scenario, n_scenarios=args.scenarios,
         batch=args.batch, steps=steps, seed=args.seed, t_max=args.horizon,
         temperature=args.temperature, lr=args.lr, clip=args.clip, popsize=args.popsize,
         sigma=args.sigma, tuned=tuned, n_agents=args.agents,
-        estimator=tune_lib.Estimator(
+        estimator=tune.Estimator(
             name=args.estimator, sigma=args.smooth_sigma, directions=args.directions
         ),
         n_val=args.validation, val_seed=args.validation_seed, val_every=args.validate_every,
         config=tuple(sorted(cfg_over.items())),
     )  # fmt: skip
-    tune_lib.validate_settings(settings)
+    tune.validate_settings(settings)
     if "beta" in tuned and not 0 < float(initial.beta) < float(initial.tau):
         raise ValueError(f"--tune beta: the initial beta = {float(initial.beta)} must be > 0")
     agents = args.agents or _default_agents(args.scenario)
@@ -341,7 +340,7 @@ def _default_agents(scenario: str) -> int:
 
 
 def tune_main(args) -> int:
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import tune
 
     try:
         settings, initial, out, holdout_seed = tune_from_args(args)
@@ -349,12 +348,10 @@ def tune_main(args) -> int:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     out.parent.mkdir(parents=True, exist_ok=True)  # the log is written after every step
-    result = tune_lib.tune(
-        settings, initial, progress=not args.quiet, log_path=tune_lib.log_path_for(out)
-    )
+    result = tune.tune(settings, initial, progress=not args.quiet, log_path=tune.log_path_for(out))
     extra = {}
     if args.holdout:
-        held = tune_lib.evaluate_objective(
+        held = tune.evaluate_objective(
             {"initial": initial, "tuned": result.params}, settings, holdout_seed, args.holdout
         )
         extra["holdout"] = {"seed": holdout_seed, "runs": args.holdout, "objective": held}
@@ -362,7 +359,7 @@ def tune_main(args) -> int:
             lo, hi = terms["total"]["ci95"]
             mean = terms["total"]["mean"]
             print(f"held-out objective, {name:<8} {mean:.4f} [{lo:.4f}, {hi:.4f}]")
-    tune_lib.save_result(result, out, extra)
+    tune.save_result(result, out, extra)
     gains = ", ".join(f"{k}={v:.3g}" for k, v in params_to_dict(result.params).items())
     how = (
         f"{settings.method}, estimator {settings.estimator.name}"
@@ -378,7 +375,7 @@ def tune_main(args) -> int:
     print(f"tuned ({how}): {gains}")
     print(
         f"{result.wall_time_s:.1f} s, {result.simulations} simulations; wrote {out} and "
-        f"{tune_lib.log_path_for(out)}"
+        f"{tune.log_path_for(out)}"
     )
     return 0
 

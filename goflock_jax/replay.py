@@ -275,7 +275,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
     v_cmd = jax.vmap(command)(ticks, pos_before, vel_before)
     extras = {"percept": percepts, "v_cmd": v_cmd}
     if cfg.perception == "depth":
-        from goflock_jax import depth_perception as dp
+        from goflock_jax import depth_perception
         from goflock_jax import raycast_depth as rd
 
         m = believed.shape[0]
@@ -283,7 +283,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
 
         def image(i):
             rotation = rd.yaw_pitch_rotation(pstate.yaw[i]) if rot is None else rot[i]
-            depth = dp.render(
+            depth = depth_perception.render(
                 cfg, world, believed[i], rotation, believed, jnp.arange(m) != i, keys[i],
                 level=rot is None,
             )  # fmt: skip

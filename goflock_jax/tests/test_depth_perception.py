@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import depth_perception as dp
-from goflock_jax import geometry, sim
+from goflock_jax import depth_perception, geometry, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config
 from goflock_jax.raycast_depth import Camera
@@ -43,8 +42,8 @@ STARTS = [[0.0, 0.0, 2.0], [-2.0, 1.0, 2.0]]
 
 @jax.jit
 def _update(world, pos, key):
-    state = dp.init(PARAMS, CFG, world, key)
-    return dp.update(PARAMS, CFG, world, state, pos, jnp.zeros_like(pos), key)
+    state = depth_perception.init(PARAMS, CFG, world, key)
+    return depth_perception.update(PARAMS, CFG, world, state, pos, jnp.zeros_like(pos), key)
 
 
 def update_once(world):
@@ -102,8 +101,8 @@ def test_masked_mode_removes_the_neighbour():
     images = {}
     for mode in ("invisible", "visible", "masked"):
         cfg = dataclasses.replace(CFG, drone_visibility=mode, drone_radius=0.3)
-        state = dp.init(PARAMS, cfg, world, jax.random.PRNGKey(0))
-        images[mode] = np.asarray(dp.depth_images(cfg, world, state, pos)[0])
+        state = depth_perception.init(PARAMS, cfg, world, jax.random.PRNGKey(0))
+        images[mode] = np.asarray(depth_perception.depth_images(cfg, world, state, pos)[0])
     assert np.all(np.isinf(images["invisible"]))
     seen = np.isfinite(images["visible"])
     assert seen.any()
@@ -115,9 +114,9 @@ def test_masked_mode_keeps_the_obstacle_around_the_neighbour():
     starts = [[0.0, 0.0, 2.0], [1.5, 0.0, 2.0]]
     world = make([wall_box(x=4.0, half_width=3.0), far_box()], starts, [10.0, 0.0, 2.0])
     cfg_m = dataclasses.replace(CFG, drone_visibility="masked", drone_radius=0.3)
-    state = dp.init(PARAMS, cfg_m, world, jax.random.PRNGKey(0))
-    masked = np.asarray(dp.depth_images(cfg_m, world, state, world.starts)[0])
-    clean = np.asarray(dp.depth_images(CFG, world, state, world.starts)[0])
+    state = depth_perception.init(PARAMS, cfg_m, world, jax.random.PRNGKey(0))
+    masked = np.asarray(depth_perception.depth_images(cfg_m, world, state, world.starts)[0])
+    clean = np.asarray(depth_perception.depth_images(CFG, world, state, world.starts)[0])
     hidden = np.isinf(masked) & np.isfinite(clean)
     assert 0 < hidden.sum() < 0.2 * hidden.size  # only the pixels behind the neighbour
     keep = np.isfinite(masked)
@@ -135,10 +134,16 @@ def test_warm_start_equals_cold_start():
     seed_new = np.concatenate([seed_new[None], np.full((11, 10, 6), np.inf)], 0)
     seed_new = seed_new.astype(np.float32)
     inf = jnp.full(shape, jnp.inf)
-    old, conv, _ = dp.plan_distance(jnp.asarray(free_old), jnp.asarray(seed_old), inf, 32)
+    old, conv, _ = depth_perception.plan_distance(
+        jnp.asarray(free_old), jnp.asarray(seed_old), inf, 32
+    )
     assert bool(conv)
-    cold, _, r_cold = dp.plan_distance(jnp.asarray(free_new), jnp.asarray(seed_new), inf, 32)
-    warm, conv, r_warm = dp.plan_distance(jnp.asarray(free_new), jnp.asarray(seed_new), old, 32)
+    cold, _, r_cold = depth_perception.plan_distance(
+        jnp.asarray(free_new), jnp.asarray(seed_new), inf, 32
+    )
+    warm, conv, r_warm = depth_perception.plan_distance(
+        jnp.asarray(free_new), jnp.asarray(seed_new), old, 32
+    )
     assert bool(conv)
     np.testing.assert_array_equal(np.asarray(warm), np.asarray(cold))
     assert int(r_warm) <= int(r_cold)
@@ -149,7 +154,9 @@ def test_inflation_is_conservative_and_tight():
     occ = rng.random((10, 10, 8)) > 0.97
     cell = 0.5
     for delta in (0.5, 0.8):
-        blocked = np.asarray(dp.blocked_cells(jnp.asarray(occ), jnp.float32(delta), cell, 2))
+        blocked = np.asarray(
+            depth_perception.blocked_cells(jnp.asarray(occ), jnp.float32(delta), cell, 2)
+        )
         occ_idx = np.argwhere(occ)
         for c in itertools.product(range(10), range(10), range(8)):
             gap = np.maximum(np.abs(occ_idx - np.asarray(c)) - 1, 0) * cell  # cube-cube
@@ -202,8 +209,10 @@ def test_camera_follows_a_rigid_body_attitude():
 
     @jax.jit
     def go(rot):
-        state = dp.init(PARAMS, CFG, world, key)
-        return dp.update(PARAMS, CFG, world, state, world.starts, jnp.zeros((2, 3)), key, rot)
+        state = depth_perception.init(PARAMS, CFG, world, key)
+        return depth_perception.update(
+            PARAMS, CFG, world, state, world.starts, jnp.zeros((2, 3)), key, rot
+        )
 
     state, _, _ = go(rots)
     walls = np.asarray(state.log_odds) > 0

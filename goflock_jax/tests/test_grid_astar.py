@@ -13,15 +13,15 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from goflock_jax import grid_astar as ga
+from goflock_jax import grid_astar
 
 SHAPES = [(8, 9, 5), (16, 16, 6)]
 
-_wavefront = jax.jit(ga.wavefront, static_argnames="max_rounds")
-_from_seeds = jax.jit(ga.wavefront_from_seeds, static_argnames="max_rounds")
-_descend = jax.jit(ga.descend_path, static_argnames="n_steps")
-_select_w1 = jax.jit(ga.select_w1, static_argnames=("n_steps", "n_los_samples"))
-_los = jax.jit(ga.line_of_sight, static_argnames="n_samples")
+_wavefront = jax.jit(grid_astar.wavefront, static_argnames="max_rounds")
+_from_seeds = jax.jit(grid_astar.wavefront_from_seeds, static_argnames="max_rounds")
+_descend = jax.jit(grid_astar.descend_path, static_argnames="n_steps")
+_select_w1 = jax.jit(grid_astar.select_w1, static_argnames=("n_steps", "n_los_samples"))
+_los = jax.jit(grid_astar.line_of_sight, static_argnames="n_samples")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -155,12 +155,12 @@ def test_converged_flag_and_rounds():
     assert bool(full.converged)
     assert 2 <= int(full.rounds) < 64
     # Started from its own solution, the solver runs no round at all.
-    again = ga.sweep_to_fixed_point(f, s, full.dist, 64)
+    again = grid_astar.sweep_to_fixed_point(f, s, full.dist, 64)
     assert bool(again[1]) and int(again[2]) == 0
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(full.dist))
     # Without the test of the start (traced flag), one round runs and changes nothing.
     for flag in (False, jnp.bool_(False)):
-        unchecked = ga.sweep_to_fixed_point(f, s, full.dist, 64, check_init=flag)
+        unchecked = grid_astar.sweep_to_fixed_point(f, s, full.dist, 64, check_init=flag)
         assert bool(unchecked[1]) and int(unchecked[2]) == 1
         np.testing.assert_array_equal(np.asarray(unchecked[0]), np.asarray(full.dist))
     # Capped result is an upper bound of the exact one and wrong somewhere.
@@ -187,7 +187,7 @@ def test_bellman_relax_equals_numpy_26_neighbour_jacobi():
         sl = tuple(slice(1 + k, 1 + k + n) for k, n in zip(o, shape, strict=True))
         best = np.minimum(best, pad[sl] + np.float32(np.sqrt(np.abs(o).sum())))
     ref = np.where(free, best, np.inf)
-    out = np.asarray(ga.bellman_relax(jnp.asarray(d), jnp.asarray(free), jnp.asarray(seed)))
+    out = np.asarray(grid_astar.bellman_relax(jnp.asarray(d), jnp.asarray(free), jnp.asarray(seed)))
     np.testing.assert_array_equal(out, ref)
 
 
@@ -200,7 +200,7 @@ def test_vmap_equals_loop_and_no_recompile():
 
     def fn(free, goal):
         traces.append(1)
-        return ga.wavefront(free, goal, max_rounds=32)
+        return grid_astar.wavefront(free, goal, max_rounds=32)
 
     batched = jax.jit(jax.vmap(fn))
     out = np.asarray(batched(jnp.asarray(frees), jnp.asarray(goals)))
@@ -214,7 +214,7 @@ def test_vmap_equals_loop_and_no_recompile():
 
 def test_goal_seed_inside():
     shape = (8, 9, 5)
-    seed = np.asarray(ga.goal_seed(shape, jnp.array([2.4, 7.6, -0.4])))
+    seed = np.asarray(grid_astar.goal_seed(shape, jnp.array([2.4, 7.6, -0.4])))
     assert seed.dtype == np.float32
     assert seed[2, 8, 0] == 0.0
     assert np.isinf(seed).sum() == seed.size - 1
@@ -227,7 +227,7 @@ def test_goal_outside_window_matches_virtual_source(goal, use_free):
     shape = (16, 16, 6)
     free = _random_free(rng, shape, 0.35)
     g = np.asarray(goal, np.float32)
-    seed = ga.goal_seed(shape, jnp.asarray(g), free=jnp.asarray(free) if use_free else None)
+    seed = grid_astar.goal_seed(shape, jnp.asarray(g), free=jnp.asarray(free) if use_free else None)
     res = _from_seeds(jnp.asarray(free), seed, max_rounds=64)
     assert bool(res.converged)
     # Oracle: virtual source → each (free, if use_free) boundary cell, weight = Euclidean dist.
@@ -336,7 +336,7 @@ def _wall_world():
 
 
 def _plan(free, agent, goal, n_steps=40, n_los=64):
-    seed = ga.goal_seed(free.shape, jnp.asarray(goal, jnp.float32), free=jnp.asarray(free))
+    seed = grid_astar.goal_seed(free.shape, jnp.asarray(goal, jnp.float32), free=jnp.asarray(free))
     dist = _from_seeds(jnp.asarray(free), seed, max_rounds=32).dist
     res = _select_w1(
         jnp.asarray(free),
@@ -415,7 +415,7 @@ def test_select_w1_is_the_farthest_cell_of_the_visible_prefix():
         j = vis.index(False) if False in vis else len(vis)
         depths.append(j)
         np.testing.assert_array_equal(np.asarray(res.w1_cell), path[max(j - 1, 1)])
-    assert len(depths) > 20 and min(depths) < ga.LOS_CHUNK < max(depths)  # both loop exits
+    assert len(depths) > 20 and min(depths) < grid_astar.LOS_CHUNK < max(depths)  # both loop exits
 
 
 def test_select_w1_inside_inflation_and_not_found():
@@ -438,8 +438,8 @@ def test_select_w1_inside_inflation_and_not_found():
 def test_world_cell_roundtrip():
     origin, cell = jnp.array([-10.0, -5.0, 0.0]), 0.5
     p = jnp.array([[-10.0, -5.0, 0.0], [-9.75, -4.75, 0.25], [3.1, 2.2, 1.7]])
-    c = ga.world_to_cell(p, origin, cell)
+    c = grid_astar.world_to_cell(p, origin, cell)
     np.testing.assert_allclose(np.asarray(c[1]), [0.0, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(np.asarray(c[0]), [-0.5, -0.5, -0.5], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(ga.cell_to_world(c, origin, cell)), p, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(ga.nearest_cell(c[2])), [26, 14, 3])
+    np.testing.assert_allclose(np.asarray(grid_astar.cell_to_world(c, origin, cell)), p, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(grid_astar.nearest_cell(c[2])), [26, 14, 3])

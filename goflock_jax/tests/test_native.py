@@ -10,9 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import depth_perception as dp
-from goflock_jax import grid_astar as ga
-from goflock_jax import native
+from goflock_jax import depth_perception, grid_astar, native
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler: pure-JAX path")
 
@@ -38,12 +36,12 @@ def test_sweep_cold_and_warm_equal_jax(seed, density):
     shape = tuple(int(s) for s in rng.integers(3, 24, 3))
     free, sd = _clutter(rng, shape, density)
     cold = jnp.full(shape, INF)
-    ref = ga._sweep_to_fixed_point_xla(free, sd, cold, 64, False)
+    ref = grid_astar._sweep_to_fixed_point_xla(free, sd, cold, 64, False)
     assert _same(native.sweep_to_fixed_point(free, sd, cold, 64, False), ref)
     assert bool(ref[1])
     # warm from the solution: 0 rounds; warm from a loose upper bound (solution + 3): rounds
     for init in (ref[0], ref[0] + 3.0):
-        want = ga._sweep_to_fixed_point_xla(free, sd, init, 64, True)
+        want = grid_astar._sweep_to_fixed_point_xla(free, sd, init, 64, True)
         assert _same(native.sweep_to_fixed_point(free, sd, init, 64, True), want)
 
 
@@ -55,7 +53,7 @@ def test_sweep_capped_rounds_equal_jax():
         free[i, 0 if (i // 2) % 2 else -1, :] = True
     free, sd = jnp.asarray(free), jnp.full(free.shape, INF).at[0, 0, 0].set(0.0)
     for cap in (1, 2, 40):
-        want = ga._sweep_to_fixed_point_xla(free, sd, jnp.full(free.shape, INF), cap, False)
+        want = grid_astar._sweep_to_fixed_point_xla(free, sd, jnp.full(free.shape, INF), cap, False)
         got = native.sweep_to_fixed_point(free, sd, jnp.full(free.shape, INF), cap, False)
         assert _same(got, want)
         assert bool(got[1]) == (cap == 40)
@@ -65,7 +63,7 @@ def test_sweep_vmapped_traced_flag_equal_jax():
     rng = np.random.default_rng(7)
     frees, seeds = zip(*(_clutter(rng, (12, 9, 5), 0.3) for _ in range(5)), strict=True)
     free, sd = jnp.stack(frees), jnp.stack(seeds)
-    cold = ga._sweep_to_fixed_point_xla
+    cold = grid_astar._sweep_to_fixed_point_xla
     sol = jax.vmap(lambda f, s: cold(f, s, jnp.full(f.shape, INF), 64, False)[0])(free, sd)
     flags = jnp.array([True, False, True, False, True])
     init = jnp.where(flags[:, None, None, None], sol, INF)
@@ -73,7 +71,7 @@ def test_sweep_vmapped_traced_flag_equal_jax():
     def run(fn):
         return jax.jit(jax.vmap(lambda f, s, i, c: fn(f, s, i, 64, c)))(free, sd, init, flags)
 
-    assert _same(run(native.sweep_to_fixed_point), run(ga._sweep_to_fixed_point_xla))
+    assert _same(run(native.sweep_to_fixed_point), run(grid_astar._sweep_to_fixed_point_xla))
 
 
 def _dijkstra(free, source):
@@ -84,7 +82,7 @@ def _dijkstra(free, source):
     shape = free.shape
     idx = np.arange(free.size).reshape(shape)
     rows, cols, w = [], [], []
-    for o, c in zip(ga._OFFS26, ga._COST26, strict=True):
+    for o, c in zip(grid_astar._OFFS26, grid_astar._COST26, strict=True):
         src = np.argwhere(free)
         dst = src + o
         ok = np.all((dst >= 0) & (dst < shape), 1)
@@ -103,7 +101,7 @@ def test_planner_uses_the_kernel_and_matches_dijkstra():
     free = rng.uniform(size=(14, 11, 6)) > 0.3
     free[0, 0, 0] = True
     ref = _dijkstra(free, (0, 0, 0))
-    got = np.asarray(ga.wavefront(jnp.asarray(free), jnp.array([0, 0, 0]), max_rounds=64))
+    got = np.asarray(grid_astar.wavefront(jnp.asarray(free), jnp.array([0, 0, 0]), max_rounds=64))
     np.testing.assert_allclose(got[free], ref[free], rtol=1e-5)
     assert np.all(np.isinf(got[~free]))
 
@@ -134,16 +132,16 @@ def test_descend_equal_jax(seed):
     rng = np.random.default_rng(seed)
     shape = tuple(int(s) for s in rng.integers(4, 20, 3))
     free, sd = _clutter(rng, shape, 0.35)
-    dist = ga._sweep_to_fixed_point_xla(free, sd, jnp.full(shape, INF), 64, False)[0]
+    dist = grid_astar._sweep_to_fixed_point_xla(free, sd, jnp.full(shape, INF), 64, False)[0]
     blocked = np.argwhere(~np.asarray(free))
     starts = [rng.integers(-3, np.array(shape) + 3) for _ in range(12)]  # incl. outside
     starts += list(blocked[:6])  # inside obstacles: the escape step
     for s in starts:
         s = jnp.asarray(s, jnp.int32)
-        want = ga._descend_path_xla(dist, s, 30)
+        want = grid_astar._descend_path_xla(dist, s, 30)
         assert bool(jnp.array_equal(native.descend_path(dist, s, 30), want)), s
     batch = jnp.asarray(np.stack(starts[:5]), jnp.int32)
-    want = jax.vmap(lambda s: ga._descend_path_xla(dist, s, 30))(batch)
+    want = jax.vmap(lambda s: grid_astar._descend_path_xla(dist, s, 30))(batch)
     got = jax.jit(jax.vmap(lambda s: native.descend_path(dist, s, 30)))(batch)
     assert bool(jnp.array_equal(got, want))
 
@@ -157,7 +155,7 @@ def test_descend_unreachable_stays_put():
 @pytest.mark.parametrize("shape", [(40, 40, 16), (5, 7, 1), (1, 1, 1), (3, 2, 9)])
 def test_dilate_equal_jax(shape):
     occ = jnp.asarray(np.random.default_rng(0).uniform(size=shape) > 0.95)
-    want = dp._dilate_cube3_xla(occ)
+    want = depth_perception._dilate_cube3_xla(occ)
     assert bool(jnp.array_equal(native.dilate_cube3(occ), want))
     assert bool(jnp.array_equal(jax.vmap(native.dilate_cube3)(occ[None])[0], want))
 
@@ -175,7 +173,7 @@ def test_first_hidden_equals_jax_line_of_sight():
         targets = jnp.asarray(rng.uniform(-3, np.array(shape) + 3, (12, 3)), jnp.float32)
         skip = jnp.asarray(np.where(rng.uniform(size=12) < 0.3, rng.uniform(0, 0.5, 12), 0.0),
                            jnp.float32)  # fmt: skip
-        los = jax.vmap(lambda b, s, f=free, a=agent: ga.line_of_sight(f, a, b, n, s))
+        los = jax.vmap(lambda b, s, f=free, a=agent: grid_astar.line_of_sight(f, a, b, n, s))
         vis = np.asarray(jax.jit(los)(targets, skip))
         for n_test in (12, 5):
             hidden = np.flatnonzero(~vis[:n_test])
@@ -191,7 +189,7 @@ def test_first_hidden_equals_jax_line_of_sight():
 def test_nearest_voxels_equal_jax_whole_and_listed():
     """Sparse maps with full-height columns (trees) and lattice-aligned queries (many ties):
     the same two voxel indices as the pure-JAX whole-window and listed-column searches."""
-    from goflock_jax import occupancy as oc
+    from goflock_jax import occupancy as occ_lib
 
     rng = np.random.default_rng(11)
     cases = []
@@ -208,12 +206,12 @@ def test_nearest_voxels_equal_jax_whole_and_listed():
         cases.append((jnp.asarray(occ), origin, q, bool(trial % 2)))
     got = []
     for occ, origin, q, surface in cases:
-        gx, gy, gz = oc._axis_terms(q, origin, 0.5, occ.shape, surface)
+        gx, gy, gz = occ_lib._axis_terms(q, origin, 0.5, occ.shape, surface)
         got.append([int(v) for v in native.nearest_voxels(occ, gx, gy, gz)])
     for (occ, origin, q, surface), g in zip(cases, got, strict=True):
         for max_columns in (None, occ.shape[0] * occ.shape[1] // 4):
             search = jax.jit(lambda o, q, org=origin, s=surface, m=max_columns:
-                             oc._nearest_voxels(o, org, 0.5, q, s, m, "xla"))  # fmt: skip
+                             occ_lib._nearest_voxels(o, org, 0.5, q, s, m, "xla"))  # fmt: skip
             assert [int(v) for v in search(occ, q)] == g
 
 
@@ -241,8 +239,8 @@ def test_bad_shapes_raise_before_the_call():
 def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
     """A fresh cache directory gets the library compiled; GOFLOCK_NATIVE=0 runs pure JAX."""
     code = (
-        "import jax.numpy as jnp; from goflock_jax import grid_astar as ga, native; "
-        "d = ga.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
+        "import jax.numpy as jnp; from goflock_jax import grid_astar, native; "
+        "d = grid_astar.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
         "print(native.available(), float(d[5, 5, 2]))"
     )
     env = dict(os.environ, GOFLOCK_NATIVE_CACHE=str(tmp_path))
@@ -286,7 +284,7 @@ def test_rollout_same_with_native_and_xla_kernels(perception):
 def test_gradients_flow_around_the_kernels():
     """The kernels' outputs are indices and flags: gradients of the points and distances built
     from them (w2..w4, w1) are the pure-JAX path's."""
-    from goflock_jax import occupancy as oc
+    from goflock_jax import occupancy as occ_lib
 
     rng = np.random.default_rng(2)
     occ = jnp.asarray(rng.uniform(size=(12, 10, 6)) < 0.05)
@@ -295,10 +293,10 @@ def test_gradients_flow_around_the_kernels():
 
     def loss(p, kernels):
         b = p + jnp.array([2.0, 1.0, 0.3])
-        near, seg = oc.nearest_and_segment(occ, origin, 0.5, p, b, kernels=kernels)
-        dist = ga.wavefront(free, jnp.array([0, 0, 0]), kernels=kernels)
+        near, seg = occ_lib.nearest_and_segment(occ, origin, 0.5, p, b, kernels=kernels)
+        dist = grid_astar.wavefront(free, jnp.array([0, 0, 0]), kernels=kernels)
         goal = jnp.array([11.0, 9.0, 5.0])
-        w1 = ga.select_w1(free, dist, p / 0.5, goal, 12, 40, kernels=kernels).w1_cell
+        w1 = grid_astar.select_w1(free, dist, p / 0.5, goal, 12, 40, kernels=kernels).w1_cell
         return near.dist + seg.dist + jnp.sum(w1 * p)
 
     p = jnp.array([2.1, 2.6, 1.2], jnp.float32)

@@ -16,8 +16,8 @@ from goflock_jax import native
 # A 6 x 6 x 3 all-free grid: the far corner is 2 cube diagonals + 3 face diagonals from (0,0,0).
 FAR_CORNER = 2 * np.sqrt(3) + 3 * np.sqrt(2)
 PLAN = (
-    "import jax.numpy as jnp; from goflock_jax import grid_astar as ga, native; "
-    "d = ga.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
+    "import jax.numpy as jnp; from goflock_jax import grid_astar, native; "
+    "d = grid_astar.wavefront(jnp.ones((6, 6, 3), bool), jnp.array([0, 0, 0])); "
     "native.available(); print(native.available(), float(d[5, 5, 2]))"
 )
 COMPILER = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")

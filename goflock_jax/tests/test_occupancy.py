@@ -11,7 +11,7 @@ import pytest
 import scipy.ndimage
 
 from goflock_jax import native
-from goflock_jax import occupancy as oc
+from goflock_jax import occupancy as occ_lib
 from goflock_jax import raycast_depth as rd
 from goflock_jax.tests.test_raycast_depth import make_world, rays_f64
 
@@ -32,7 +32,7 @@ POSES = [
 ]
 
 render = jax.jit(rd.render_depth, static_argnums=1)
-integrate = jax.jit(oc.integrate_depth, static_argnums=2)
+integrate = jax.jit(occ_lib.integrate_depth, static_argnums=2)
 
 
 def ref_integrate(log_odds, origin, cell, depth, camera, pos, rot):
@@ -69,8 +69,8 @@ def ref_integrate(log_odds, origin, cell, depth, camera, pos, rot):
             t = np.arange(n) * step
             t = t[t < t_hit - margin]
             mark(pos + t[:, None] * d, misses)
-    delta = np.where(hits, oc.L_HIT, np.where(misses, oc.L_MISS, 0.0))
-    return np.clip(log_odds + delta, oc.L_MIN, oc.L_MAX), ambiguous
+    delta = np.where(hits, occ_lib.L_HIT, np.where(misses, occ_lib.L_MISS, 0.0))
+    return np.clip(log_odds + delta, occ_lib.L_MIN, occ_lib.L_MAX), ambiguous
 
 
 def dilate_ambiguous(ambiguous, shape):
@@ -81,7 +81,7 @@ def dilate_ambiguous(ambiguous, shape):
 
 
 def test_integrate_matches_numpy_reference():
-    grid = oc.make_grid(SHAPE, CELL, ORIGIN)
+    grid = occ_lib.make_grid(SHAPE, CELL, ORIGIN)
     ref = np.zeros(SHAPE)
     ambiguous = []
     for pos, rot in POSES:
@@ -91,7 +91,9 @@ def test_integrate_matches_numpy_reference():
         ambiguous += amb
     got = np.asarray(grid.log_odds)
     differ = ~np.isclose(got, ref, atol=1e-5)
-    assert (np.asarray(oc.occupied(grid)) == (ref > 0))[~dilate_ambiguous(ambiguous, SHAPE)].all()
+    assert (np.asarray(occ_lib.occupied(grid)) == (ref > 0))[
+        ~dilate_ambiguous(ambiguous, SHAPE)
+    ].all()
     assert not differ[~dilate_ambiguous(ambiguous, SHAPE)].any()
     assert differ.sum() <= 5
     assert (ref > 0).sum() > 100 and (ref < 0).sum() > 1000
@@ -101,13 +103,13 @@ def test_box_surfaces_end_up_occupied():
     """Looking at the -x face of an axis-aligned box: the voxels of that face are occupied, the
     air in front is free, the inside of the box is not occupied (not observed)."""
     world = make_world(boxes=[((5.0, 0.0, 1.0), (2.0, 2.0, 2.0), 0.0)])
-    grid = oc.make_grid(SHAPE, CELL, ORIGIN)
+    grid = occ_lib.make_grid(SHAPE, CELL, ORIGIN)
     pos = np.array([0.0, 0.0, 1.0], np.float32)
     cam = rd.Camera(width=64, height=48, fov_h=40, fov_v=30)
     depth = render(world, cam, pos, np.eye(3, dtype=np.float32))
     grid = integrate(grid, depth, cam, pos, np.eye(3, dtype=np.float32))
-    occ = np.asarray(oc.occupied(grid))
-    centers = np.asarray(oc.voxel_centers(SHAPE, ORIGIN, CELL))
+    occ = np.asarray(occ_lib.occupied(grid))
+    centers = np.asarray(occ_lib.voxel_centers(SHAPE, ORIGIN, CELL))
     face = (
         (np.abs(centers[..., 0] - 4.0) < CELL / 2)
         & (np.abs(centers[..., 1]) < 0.8)
@@ -123,11 +125,11 @@ def test_box_surfaces_end_up_occupied():
         & (np.abs(centers[..., 1]) < 0.3)
         & (np.abs(centers[..., 2] - 1.0) < 0.3)
     )
-    assert np.asarray(oc.free(grid))[air].all()
+    assert np.asarray(occ_lib.free(grid))[air].all()
 
 
 def test_inf_and_dropout_never_occupy():
-    grid = oc.make_grid(SHAPE, CELL, ORIGIN)
+    grid = occ_lib.make_grid(SHAPE, CELL, ORIGIN)
     pos, rot = POSES[0]
     all_inf = jnp.full((CAM.height, CAM.width), jnp.inf)
     g1 = integrate(grid, all_inf, CAM, pos, rot)
@@ -142,7 +144,7 @@ def test_inf_and_dropout_never_occupy():
     dropped = rd.apply_depth_noise(depth, noisy_cam, jax.random.PRNGKey(3))
     assert np.isinf(np.asarray(dropped)).sum() > np.isinf(np.asarray(depth)).sum() + 50
     g2 = integrate(grid, dropped, noisy_cam, pos, rot)
-    occ_clean, occ_drop = np.asarray(oc.occupied(clean)), np.asarray(oc.occupied(g2))
+    occ_clean, occ_drop = np.asarray(occ_lib.occupied(clean)), np.asarray(occ_lib.occupied(g2))
     assert occ_drop.sum() > 0 and not (occ_drop & ~occ_clean).any()
     # An already mapped obstacle survives an all-inf frame (e.g. camera closer than near).
     np.testing.assert_array_equal(
@@ -151,27 +153,27 @@ def test_inf_and_dropout_never_occupy():
 
 
 def test_log_odds_clamped_and_stride():
-    grid = oc.make_grid(SHAPE, CELL, ORIGIN)
+    grid = occ_lib.make_grid(SHAPE, CELL, ORIGIN)
     pos, rot = POSES[0]
     depth = render(SCENE, CAM, pos, rot)
     for _ in range(6):
         grid = integrate(grid, depth, CAM, pos, rot)
     lo = np.asarray(grid.log_odds)
-    assert lo.max() == pytest.approx(oc.L_MAX) and lo.min() == pytest.approx(oc.L_MIN)
-    sub = jax.jit(oc.integrate_depth, static_argnums=2, static_argnames="pixel_stride")
-    g = sub(oc.make_grid(SHAPE, CELL, ORIGIN), depth, CAM, pos, rot, pixel_stride=2)
+    assert lo.max() == pytest.approx(occ_lib.L_MAX) and lo.min() == pytest.approx(occ_lib.L_MIN)
+    sub = jax.jit(occ_lib.integrate_depth, static_argnums=2, static_argnames="pixel_stride")
+    g = sub(occ_lib.make_grid(SHAPE, CELL, ORIGIN), depth, CAM, pos, rot, pixel_stride=2)
     full = np.asarray(
-        oc.occupied(integrate(oc.make_grid(SHAPE, CELL, ORIGIN), depth, CAM, pos, rot))
+        occ_lib.occupied(integrate(occ_lib.make_grid(SHAPE, CELL, ORIGIN), depth, CAM, pos, rot))
     )
-    half = np.asarray(oc.occupied(g))
+    half = np.asarray(occ_lib.occupied(g))
     assert 0 < half.sum() < full.sum()
 
 
 def test_recenter_shifts_by_whole_cells():
     rng = np.random.default_rng(0)
     lo = rng.normal(size=SHAPE).astype(np.float32)
-    grid = oc.VoxelGrid(jnp.asarray(lo), jnp.asarray(ORIGIN), CELL)
-    moved = jax.jit(oc.recenter)(grid, ORIGIN + np.array([3 * CELL + 0.02, -2 * CELL, 0.0]))
+    grid = occ_lib.VoxelGrid(jnp.asarray(lo), jnp.asarray(ORIGIN), CELL)
+    moved = jax.jit(occ_lib.recenter)(grid, ORIGIN + np.array([3 * CELL + 0.02, -2 * CELL, 0.0]))
     np.testing.assert_allclose(
         np.asarray(moved.origin), ORIGIN + [3 * CELL, -2 * CELL, 0], atol=1e-5
     )
@@ -187,21 +189,21 @@ def test_inflate_equals_scipy(radius_cells):
     occ[0, 0, 0] = occ[-1, 6, 8] = True  # edges and corners
     struct = np.zeros((2 * int(radius_cells) + 1,) * 3, bool)
     r = int(radius_cells)
-    for i, j, k in oc.ball_offsets(radius_cells):
+    for i, j, k in occ_lib.ball_offsets(radius_cells):
         struct[i + r, j + r, k + r] = True
     ref = scipy.ndimage.binary_dilation(occ, struct) if r else occ
-    np.testing.assert_array_equal(np.asarray(oc.inflate(occ, radius_cells)), ref)
+    np.testing.assert_array_equal(np.asarray(occ_lib.inflate(occ, radius_cells)), ref)
     # Metres with a cell size, and a traced radius bounded by max_radius_cells (below one cell:
     # the lax.cond fast path).
-    np.testing.assert_array_equal(np.asarray(oc.inflate(occ, radius_cells * 0.25, 0.25)), ref)
-    traced = jax.jit(lambda o, d: oc.inflate(o, d, 0.25, max_radius_cells=4))
+    np.testing.assert_array_equal(np.asarray(occ_lib.inflate(occ, radius_cells * 0.25, 0.25)), ref)
+    traced = jax.jit(lambda o, d: occ_lib.inflate(o, d, 0.25, max_radius_cells=4))
     np.testing.assert_array_equal(np.asarray(traced(occ, radius_cells * 0.25)), ref)
 
 
 def test_ball_offsets_are_a_ball():
-    o = oc.ball_offsets(2.0)
+    o = occ_lib.ball_offsets(2.0)
     assert len(o) == 33  # 1 + 6 + 12 + 8 + 6 (|o|^2 in {0, 1, 2, 3, 4})
-    assert len(oc.ball_offsets(0.4)) == 1
+    assert len(occ_lib.ball_offsets(0.4)) == 1
 
 
 def np_nearest(occ, origin, cell, p, surface):
@@ -240,7 +242,7 @@ def test_nearest_occupied_equals_brute_force(surface, max_columns, kernels):
     occ = rng.random(shape) < 0.03
     assert 5 < np.any(occ, -1).sum() <= 40
     f = jax.jit(
-        lambda o, org, p, s: oc.nearest_occupied(o, org, cell, p, s, max_columns, kernels),
+        lambda o, org, p, s: occ_lib.nearest_occupied(o, org, cell, p, s, max_columns, kernels),
         static_argnums=3,
     )
     for p in rng.uniform([-2, -3, -1], [7, 4, 4], (20, 3)):
@@ -257,7 +259,7 @@ def test_nearest_occupied_equals_brute_force(surface, max_columns, kernels):
         np.testing.assert_allclose(np.asarray(pt), p, atol=1e-6)
     # Empty map: far placeholder.
     pt, d = f(np.zeros(shape, bool), origin, p, surface)
-    assert float(d) == oc.FAR and np.asarray(pt)[0] > 1e5
+    assert float(d) == occ_lib.FAR and np.asarray(pt)[0] > 1e5
 
 
 @pytest.mark.parametrize("max_columns", [None, 40, 5])
@@ -267,7 +269,7 @@ def test_segment_nearest_occupied(max_columns, kernels):
     occ = rng.random(shape) < 0.03
     assert 5 < np.any(occ, -1).sum() <= 40
     f = jax.jit(
-        lambda o, org, a, b, n, s: oc.segment_nearest_occupied(o, org, cell, a, b, n, s,
+        lambda o, org, a, b, n, s: occ_lib.segment_nearest_occupied(o, org, cell, a, b, n, s,
                                                                max_columns, kernels),
         static_argnums=(4, 5),
     )  # fmt: skip
@@ -290,7 +292,7 @@ def test_segment_nearest_occupied(max_columns, kernels):
             _, d_w3 = np_nearest(occ, origin, cell, w3, surface)
             assert d_w3 < 1e-4
     w3, w4, d = f(np.zeros(shape, bool), origin, a, b, n, True)
-    assert float(d) == oc.FAR
+    assert float(d) == occ_lib.FAR
 
 
 def test_listed_columns_pick_the_same_voxels_as_the_whole_window(kernels):
@@ -299,7 +301,7 @@ def test_listed_columns_pick_the_same_voxels_as_the_whole_window(kernels):
     occ = np.zeros(shape, bool)
     occ[2::4, 1::3, 1::2] = True  # many voxels at equal distances from lattice-aligned points
     f = jax.jit(
-        lambda a, b, m: oc.nearest_and_segment(occ, origin, cell, a, b, 9, True, m, kernels),
+        lambda a, b, m: occ_lib.nearest_and_segment(occ, origin, cell, a, b, 9, True, m, kernels),
         static_argnums=2,
     )
     rng = np.random.default_rng(3)
@@ -312,12 +314,12 @@ def test_listed_columns_pick_the_same_voxels_as_the_whole_window(kernels):
 
 def test_vmap_over_drones():
     """One map per drone: integrate is vmappable over (grid, depth, pose)."""
-    grids = jax.vmap(lambda o: oc.make_grid(SHAPE, CELL, o))(jnp.stack([ORIGIN] * 3))
+    grids = jax.vmap(lambda o: occ_lib.make_grid(SHAPE, CELL, o))(jnp.stack([ORIGIN] * 3))
     pos = jnp.stack([p for p, _ in POSES])
     rot = jnp.stack([r for _, r in POSES])
     depth = jax.jit(jax.vmap(lambda p, r: rd.render_depth(SCENE, CAM, p, r)))(pos, rot)
-    f = jax.jit(jax.vmap(lambda g, d, p, r: oc.integrate_depth(g, d, CAM, p, r)))
+    f = jax.jit(jax.vmap(lambda g, d, p, r: occ_lib.integrate_depth(g, d, CAM, p, r)))
     out = f(grids, depth, pos, rot)
     for i in range(3):
-        one = integrate(oc.make_grid(SHAPE, CELL, ORIGIN), depth[i], CAM, pos[i], rot[i])
+        one = integrate(occ_lib.make_grid(SHAPE, CELL, ORIGIN), depth[i], CAM, pos[i], rot[i])
         np.testing.assert_array_equal(np.asarray(out.log_odds[i]), np.asarray(one.log_odds))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from goflock_jax import quadrotor as q
+from goflock_jax import quadrotor
 
 NAV_DT = 1.0 / 30.0
 PHYSICS_HZ = 300.0
@@ -38,8 +38,8 @@ TWIN_OMEGA_TOL = 1e-3  # rad/s
 def dyn():
     """Both plants at 30 Hz / 300 Hz, step functions jitted once for M drones."""
     out = {}
-    for kind in q.KINDS:
-        d = q.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
+    for kind in quadrotor.KINDS:
+        d = quadrotor.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
         out[kind] = (d, jax.jit(d.step_fn))
     return out
 
@@ -64,7 +64,7 @@ def step_runs(dyn):
     v = np.zeros((150, M, 3), np.float32)
     v[:, 1, 0] = 1.0
     v[:, 2, 2] = 1.0
-    return {kind: rollout(dyn, kind, v) for kind in q.KINDS}
+    return {kind: rollout(dyn, kind, v) for kind in quadrotor.KINDS}
 
 
 def varied_commands(n_ticks=150, seed=0):
@@ -96,37 +96,37 @@ def step_metrics(t, v, target):
 
 
 def test_model_parameters():
-    m = q.load_mj_model()
+    m = quadrotor.load_mj_model()
     assert m.nq == 7 and m.nv == 6 and m.nu == 4 and m.nmat >= 1
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    p = q.params_from_model(m)
+    p = quadrotor.params_from_model(m)
     assert 0.5 <= float(p.mass) <= 1.5
     assert float(4 * p.f_max) > 2.0 * float(p.mass) * 9.81  # thrust-to-weight above 2
     # the mixer inverts the allocation: hover thrust maps to four equal rotor thrusts
     hover = float(p.mass) * 9.81
     np.testing.assert_allclose(p.mixer @ jnp.array([hover, 0, 0, 0]), hover / 4, rtol=1e-6)
-    assert q.load_mj_model(0.002).opt.timestep == 0.002
+    assert quadrotor.load_mj_model(0.002).opt.timestep == 0.002
 
 
 def test_validation():
     with pytest.raises(ValueError, match="unknown quadrotor dynamics"):
-        q.make_quadrotor_dynamics("rotorcraft")
+        quadrotor.make_quadrotor_dynamics("rotorcraft")
     with pytest.raises(ValueError, match="multiple of the navigation rate"):
-        q.substeps_for(1 / 30, 500.0)
-    assert q.substeps_for(1 / 30, 300.0) == 10
-    assert q.substeps_for(0.02, 500.0) == 10
+        quadrotor.substeps_for(1 / 30, 500.0)
+    assert quadrotor.substeps_for(1 / 30, 300.0) == 10
+    assert quadrotor.substeps_for(0.02, 500.0) == 10
     with pytest.raises(ValueError, match="unknown controller gains"):
-        q.params_from_model(kp=1.0)
+        quadrotor.params_from_model(kp=1.0)
     with pytest.raises(ValueError, match="positions must have shape"):
-        q.quad_init(2, np.zeros((3, 3)))
+        quadrotor.quad_init(2, np.zeros((3, 3)))
 
 
 def test_rotation_helpers():
     rng = np.random.default_rng(1)
     quat = rng.normal(size=(5, 4))
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-    r = np.asarray(q.quat_to_rot(jnp.asarray(quat, jnp.float32)))
+    r = np.asarray(quadrotor.quat_to_rot(jnp.asarray(quat, jnp.float32)))
     for i in range(5):
         ref = np.zeros(9)
         mujoco.mju_quat2Mat(ref, quat[i])
@@ -135,7 +135,7 @@ def test_rotation_helpers():
     omega = rng.normal(size=3) * 3
     ref = quat[0].copy()
     mujoco.mju_quatIntegrate(ref, omega, 0.01)
-    got = q._quat_integrate(
+    got = quadrotor._quat_integrate(
         jnp.asarray(quat[0], jnp.float32), jnp.asarray(omega, jnp.float32), 0.01
     )
     np.testing.assert_allclose(got, ref, atol=1e-6)
@@ -149,7 +149,7 @@ def test_rotation_helpers():
 @pytest.fixture(scope="module")
 def single_mjx():
     """One jitted mjx.step of the single-drone model with a given ctrl, and the C model."""
-    mj_model = q.load_mj_model(1.0 / PHYSICS_HZ)
+    mj_model = quadrotor.load_mj_model(1.0 / PHYSICS_HZ)
     model = mjx.put_model(mj_model)
 
     @jax.jit
@@ -174,8 +174,8 @@ def test_mjx_matches_c_mj_step(single_mjx, mode):
     """1 s at 300 Hz: MJX and mujoco.mj_step get the same motor commands at every step, either
     fixed open-loop thrusts or the controller evaluated on the C state; states agree to 1e-4."""
     mj_model, step = single_mjx
-    p = q.params_from_model(mj_model)
-    ctl = jax.jit(q.velocity_controller)
+    p = quadrotor.params_from_model(mj_model)
+    ctl = jax.jit(quadrotor.velocity_controller)
     dt = mj_model.opt.timestep
     d = _c_data(mj_model, [0.0, 0.0, 1.0], omega=[0.3, -0.2, 0.1])
     qpos, qvel = jnp.asarray(d.qpos, jnp.float32), jnp.asarray(d.qvel, jnp.float32)
@@ -216,9 +216,9 @@ def test_mjx_tick_matches_c_closed_loop(dyn):
     """The whole mjx_step pipeline (controller inside the MJX substeps) against a C closed loop
     with the same controller evaluated on the C state, 30 ticks (1 s) for three drones."""
     d_mjx, step = dyn["mjx"]
-    mj_model = q.load_mj_model(d_mjx.physics_dt)
+    mj_model = quadrotor.load_mj_model(d_mjx.physics_dt)
     p = d_mjx.params
-    ctl = jax.jit(jax.vmap(q.velocity_controller, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
+    ctl = jax.jit(jax.vmap(quadrotor.velocity_controller, in_axes=(None, 0, 0, 0, 0, 0, 0, None)))
     v_seq = np.zeros((30, M, 3), np.float32)
     v_seq[:, 0] = [1.0, 0.0, 0.0]
     v_seq[:15, 1] = [0.0, -1.0, 0.5]
@@ -265,7 +265,7 @@ def test_mjx_tick_matches_c_closed_loop(dyn):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind", q.KINDS)
+@pytest.mark.parametrize("kind", quadrotor.KINDS)
 def test_hover_holds_position(step_runs, kind):
     r = step_runs[kind]
     drift = np.linalg.norm(r.pos[:60, 0] - START[0], axis=-1).max()  # first 2 s
@@ -273,7 +273,7 @@ def test_hover_holds_position(step_runs, kind):
     assert np.abs(r.rot[:60, 0] - np.eye(3)).max() < 1e-3
 
 
-@pytest.mark.parametrize("kind", q.KINDS)
+@pytest.mark.parametrize("kind", quadrotor.KINDS)
 @pytest.mark.parametrize("axis", [0, 2])
 def test_velocity_step_response(step_runs, kind, axis):
     """1 m/s step from hover: rise time, overshoot < 20 %, steady error < 0.05 m/s, no
@@ -292,7 +292,7 @@ def test_velocity_step_response(step_runs, kind, axis):
     assert np.abs(r.vel[:, drone, others]).max() < 0.05
 
 
-@pytest.mark.parametrize("kind", q.KINDS)
+@pytest.mark.parametrize("kind", quadrotor.KINDS)
 def test_yaw_step(dyn, kind):
     """Yaw set-points 0.5, 1.0 and -2.0 rad from hover: reached within 2 s, small overshoot,
     the drone stays in place and level."""
@@ -312,7 +312,7 @@ def test_perturbed_hover_recovers(dyn):
     s = d.init_fn(jnp.asarray(START))
     tilt = math.radians(20.0)
     quat = jnp.array([math.cos(tilt / 2), math.sin(tilt / 2), 0.0, 0.0])
-    s = q.replace(
+    s = quadrotor.replace(
         s, quat=jnp.tile(quat, (M, 1)), omega=jnp.tile(jnp.array([1.0, -1.0, 0.5]), (M, 1))
     )
     for _ in range(60):
@@ -324,32 +324,32 @@ def test_perturbed_hover_recovers(dyn):
 def test_integral_action_rejects_mass_mismatch():
     """Plant 15 % heavier than the controller believes, hover for 8 s: P-only (default) sinks at
     a steady rate, ki > 0 removes it; the integrator stays within i_max."""
-    plant = q.params_from_model()
-    plant = q.replace(plant, mass=plant.mass * 1.15, inertia=plant.inertia * 1.15)
+    plant = quadrotor.params_from_model()
+    plant = quadrotor.replace(plant, mass=plant.mass * 1.15, inertia=plant.inertia * 1.15)
     dt = 1.0 / PHYSICS_HZ
 
     @jax.jit
     def hover(ctrl_params):
         def body(c, _):
             pos, vel, quat, omega, integ = c
-            u = q.velocity_controller(
+            u = quadrotor.velocity_controller(
                 ctrl_params, vel, quat, omega, integ, jnp.zeros(3), jnp.float32(0.0), dt
             )
-            b = q.rigid_body_step(plant, pos, vel, quat, omega, u.thrust, dt)
+            b = quadrotor.rigid_body_step(plant, pos, vel, quat, omega, u.thrust, dt)
             return (b.pos, b.vel, b.quat, b.omega, u.integ), b.vel[2]
 
         c0 = (jnp.zeros(3), jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3))
         c, vz = jax.lax.scan(body, c0, None, length=int(8 * PHYSICS_HZ))
         return vz, c[4]
 
-    vz_p, _ = hover(q.params_from_model())
-    vz_pi, integ = hover(q.params_from_model(ki=(0.5, 0.5, 2.0)))
+    vz_p, _ = hover(quadrotor.params_from_model())
+    vz_pi, integ = hover(quadrotor.params_from_model(ki=(0.5, 0.5, 2.0)))
     assert float(vz_p[-1]) < -0.2  # P-only: steady sink ≈ -0.15 g / kv_z = -0.37 m/s
     assert abs(float(vz_pi[-1])) < 0.02
-    assert float(jnp.abs(integ).max()) <= float(q.GAIN_DEFAULTS["i_max"]) + 1e-6
+    assert float(jnp.abs(integ).max()) <= float(quadrotor.GAIN_DEFAULTS["i_max"]) + 1e-6
 
 
-@pytest.mark.parametrize("kind", q.KINDS)
+@pytest.mark.parametrize("kind", quadrotor.KINDS)
 def test_extreme_commands_stay_finite(dyn, kind):
     """Absurd commands saturate tilt, thrust and rates, never give NaN; tilt ≤ 35° + margin."""
     v = np.tile(np.array([[50.0, -50.0, 30.0], [-40.0, 10.0, -30.0], [0.0, 0.0, 0.0]]), (30, 1, 1))
@@ -388,7 +388,7 @@ def test_twin_tracks_mjx(dyn):
 
 
 def test_vmap_over_scenarios_equals_loop():
-    d = q.make_quadrotor_dynamics("quadrotor", NAV_DT, PHYSICS_HZ)
+    d = quadrotor.make_quadrotor_dynamics("quadrotor", NAV_DT, PHYSICS_HZ)
     rng = np.random.default_rng(2)
     pos = jnp.asarray(rng.normal(size=(4, 2, 3)), jnp.float32)
     vel = jnp.asarray(rng.normal(size=(4, 2, 3)), jnp.float32)
@@ -423,7 +423,7 @@ def test_second_call_does_not_recompile(dyn):
 
 def test_gradient_wrt_command_scale_matches_finite_differences():
     """d/ds of a short twin rollout's loss with v_cmd = s * v0 (smooth: no saturation)."""
-    d = q.make_quadrotor_dynamics("quadrotor", NAV_DT, PHYSICS_HZ)
+    d = quadrotor.make_quadrotor_dynamics("quadrotor", NAV_DT, PHYSICS_HZ)
     v0 = jnp.array([[0.8, -0.3, 0.2], [0.1, 0.5, -0.2]])
     target = jnp.array([[0.3, 0.0, 1.0], [0.0, 0.3, 0.9]])
 
@@ -460,7 +460,7 @@ def test_mjx_gradient_matches_twin():
     v0 = jnp.array([[0.8, -0.3, 0.2]])
 
     def make_loss(kind):
-        d = q.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
+        d = quadrotor.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
 
         def loss(scale):
             s = d.init_fn(jnp.array([[0.0, 0.0, 1.0]]))
@@ -476,10 +476,10 @@ def test_mjx_gradient_matches_twin():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", q.KINDS)
+@pytest.mark.parametrize("kind", quadrotor.KINDS)
 def test_long_flight_vmapped_scan(kind):
     """60 s, 8 scenarios x 9 drones under lax.scan: finite, commands tracked."""
-    d = q.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
+    d = quadrotor.make_quadrotor_dynamics(kind, NAV_DT, PHYSICS_HZ)
     rng = np.random.default_rng(3)
     v = jnp.asarray(rng.uniform(-2, 2, (8, 9, 3)), jnp.float32)
 

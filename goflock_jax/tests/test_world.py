@@ -21,7 +21,7 @@ from scipy import optimize
 from scipy.spatial import Delaunay, cKDTree
 
 from goflock_jax import geometry, scenarios
-from goflock_jax import world as W
+from goflock_jax import world as world_lib
 from goflock_jax.types import replace
 
 # ------------------------------------------------------------------------------------------
@@ -185,7 +185,7 @@ RASTERIZE = jax.jit(geometry.rasterize, static_argnums=3)
 
 
 def one_world(boxes=(), cylinders=(), ellipsoids=(), capacity=None):
-    return W.make_world(
+    return world_lib.make_world(
         boxes=boxes, cylinders=cylinders, ellipsoids=ellipsoids, bounds=BOUNDS,
         starts=[[-19.0, -19.0, -19.0]], goal=[19.0, 19.0, 19.0], capacity=capacity,
     )  # fmt: skip
@@ -488,7 +488,7 @@ def test_make_world_padding_and_capacity():
     w = one_world(boxes=[BOX], cylinders=[CYL], capacity=(3, 2, 4))
     assert w.capacity == (3, 2, 4)
     assert w.box_mask.tolist() == [True, False, False] and not np.asarray(w.ell_mask).any()
-    assert np.all(np.asarray(w.box_center)[1:] == W.PAD_CENTER)
+    assert np.all(np.asarray(w.box_center)[1:] == world_lib.PAD_CENTER)
     assert np.all(np.asarray(w.ell_radii) > 0) and w.box_center.dtype == jnp.float32
     assert one_world().capacity == (1, 1, 1)
     with pytest.raises(ValueError, match="capacity for boxes"):
@@ -503,22 +503,22 @@ def test_stack_worlds_pads_and_vmaps():
             boxes=[BOX], ellipsoids=[ELL, SPHERE, dict(center=[2.0, -2, 0], radii=[0.5, 1, 1.5])]
         ),
     ]
-    batch = W.stack_worlds(ws)
+    batch = world_lib.stack_worlds(ws)
     assert batch.capacity == (1, 2, 3) and batch.starts.shape == (3, 1, 3)
     pts = jnp.asarray(np.random.default_rng(8).uniform(-3, 3, (3, 3)), jnp.float32)
     batched = jax.jit(jax.vmap(geometry.signed_distance))(batch, pts)
     f = jax.jit(geometry.signed_distance)  # one compile per capacity
     loop = [float(f(w, p)) for w, p in zip(ws, pts, strict=True)]
     np.testing.assert_allclose(batched, loop, atol=1e-6)
-    back = W.unstack_worlds(batch)
+    back = world_lib.unstack_worlds(batch)
     assert len(back) == 3 and back[0].capacity == (1, 2, 3)
     np.testing.assert_array_equal(
-        np.asarray(W.world_at(batch, 2).ell_center), np.asarray(ws[2].ell_center)
+        np.asarray(world_lib.world_at(batch, 2).ell_center), np.asarray(ws[2].ell_center)
     )
-    two = W.make_world(bounds=BOUNDS, starts=[[0.0, 0, 0], [1.0, 1, 1]], goal=[5.0, 5, 5])
+    two = world_lib.make_world(bounds=BOUNDS, starts=[[0.0, 0, 0], [1.0, 1, 1]], goal=[5.0, 5, 5])
     with pytest.raises(ValueError, match="same agent count"):
-        W.stack_worlds([ws[0], two])
-    W.validate_world(batch)
+        world_lib.stack_worlds([ws[0], two])
+    world_lib.validate_world(batch)
 
 
 def _sample_dict():
@@ -536,23 +536,23 @@ def _sample_dict():
 def test_json_round_trip_exact(tmp_path):
     path = tmp_path / "w.json"
     path.write_text(json.dumps(_sample_dict()))
-    w = W.load_world(path, capacity=(4, 3, 2))
+    w = world_lib.load_world(path, capacity=(4, 3, 2))
     assert w.capacity == (4, 3, 2)
-    W.save_world(w, tmp_path / "w2.json")
+    world_lib.save_world(w, tmp_path / "w2.json")
     saved = json.loads((tmp_path / "w2.json").read_text())
     assert saved == _sample_dict()  # shortest float32 decimals: the original text values
-    w2 = W.load_world(tmp_path / "w2.json", capacity=(4, 3, 2))
-    for k in W._fields():
+    w2 = world_lib.load_world(tmp_path / "w2.json", capacity=(4, 3, 2))
+    for k in world_lib._fields():
         np.testing.assert_array_equal(np.asarray(getattr(w, k)), np.asarray(getattr(w2, k)))
     # a random float32 world survives bit for bit
     rng = np.random.default_rng(9)
     d = _sample_dict()
     d["boxes"][0]["yaw"] = float(rng.normal())
     d["ellipsoids"][0]["radii"] = rng.uniform(0.5, 2, 3).tolist()
-    w3 = W.world_from_dict(d)
-    W.save_world(w3, tmp_path / "w3.json")
-    w4 = W.load_world(tmp_path / "w3.json")
-    for k in W._fields():
+    w3 = world_lib.world_from_dict(d)
+    world_lib.save_world(w3, tmp_path / "w3.json")
+    w4 = world_lib.load_world(tmp_path / "w3.json")
+    for k in world_lib._fields():
         np.testing.assert_array_equal(np.asarray(getattr(w3, k)), np.asarray(getattr(w4, k)))
 
 
@@ -560,7 +560,7 @@ def test_json_round_trip_exact(tmp_path):
 @given(st.floats(width=32, allow_nan=False, allow_infinity=False))
 def test_float32_text_round_trip(x):
     x32 = np.float32(x)
-    assert np.float32(json.loads(json.dumps(W._f32_to_py(x32)))) == x32
+    assert np.float32(json.loads(json.dumps(world_lib._f32_to_py(x32)))) == x32
 
 
 def _mutate(path_keys, value):
@@ -607,32 +607,32 @@ def test_bad_world_files(tmp_path, mutation, message):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(mutation(_sample_dict())))
     with pytest.raises(ValueError, match=message):
-        W.load_world(path)
+        world_lib.load_world(path)
 
 
 def test_bad_json_text(tmp_path):
     path = tmp_path / "broken.json"
     path.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
-        W.load_world(path)
+        world_lib.load_world(path)
 
 
 def test_validate_world_rejects():
     base = _sample_dict()
-    W.validate_world(W.world_from_dict(base))
+    world_lib.validate_world(world_lib.world_from_dict(base))
     # start overlapping the cylinder (within clearance of its side)
     d = _sample_dict()
     d["cylinders"][0]["center"] = [5.9, 0.0]
     with pytest.raises(ValueError, match=r"starts\[0\] .* cylinders\[0\]"):
-        W.validate_world(W.world_from_dict(d))
+        world_lib.validate_world(world_lib.world_from_dict(d))
     # goal near (not inside) the ellipsoid: within the clearance
     d = _sample_dict()
     d["goal"] = [15.0, 7.0, 3.0 + 1.1 + 0.2]
     with pytest.raises(ValueError, match=r"goal .* ellipsoids\[0\]"):
-        W.validate_world(W.world_from_dict(d))
-    W.validate_world(W.world_from_dict(d), clearance=0.1)
+        world_lib.validate_world(world_lib.world_from_dict(d))
+    world_lib.validate_world(world_lib.world_from_dict(d), clearance=0.1)
     # array-level problems that bypass the parser
-    w = W.world_from_dict(base)
+    w = world_lib.world_from_dict(base)
     bad = [
         (dict(box_size=w.box_size.at[1, 0].set(-1.0)), r"boxes\[1\]\.size must be positive"),
         (dict(cyl_radius=w.cyl_radius.at[0].set(0.0)), r"cylinders\[0\]\.radius must be positive"),
@@ -648,7 +648,7 @@ def test_validate_world_rejects():
     ]
     for change, message in bad:
         with pytest.raises(ValueError, match=message):
-            W.validate_world(replace(w, **change))
+            world_lib.validate_world(replace(w, **change))
 
 
 # ------------------------------------------------------------------------------------------
@@ -657,7 +657,7 @@ def test_validate_world_rejects():
 
 
 def _arrays(w):
-    return {k: np.asarray(getattr(w, k)) for k in W._fields()}
+    return {k: np.asarray(getattr(w, k)) for k in world_lib._fields()}
 
 
 @pytest.mark.parametrize("name", list(scenarios.SCENARIOS))
@@ -669,11 +669,11 @@ def test_generators_deterministic_fixed_capacity_valid(name):
     assert not np.array_equal(np.asarray(a.starts), np.asarray(c.starts))
     caps = {gen(s).capacity for s in range(4)}
     assert caps == {scenarios.SCENARIO_CAPACITY[name]}
-    W.validate_world(c)
+    world_lib.validate_world(c)
     # a JAX key works as a seed and is deterministic too
     k1, k2 = gen(jax.random.key(7)), gen(jax.random.PRNGKey(7))
     np.testing.assert_array_equal(np.asarray(k1.starts), np.asarray(gen(jax.random.key(7)).starts))
-    W.validate_world(k2)
+    world_lib.validate_world(k2)
     # bounds: the known-map grid covers them at 0.5 m; all but the forest fit 56 x 32 x 6 m
     ext = np.asarray(a.bounds[1] - a.bounds[0])
     shape = scenarios.SCENARIO_GRID[name]
@@ -686,7 +686,7 @@ def test_generators_deterministic_fixed_capacity_valid(name):
     s = np.asarray(a.starts)
     dist = np.linalg.norm(s[:, None] - s[None], axis=-1) + np.eye(n) * 1e9
     assert 2.0 < dist.min() < 3.5
-    assert W.stack_worlds([a, c]).starts.shape == (2, n, 3)
+    assert world_lib.stack_worlds([a, c]).starts.shape == (2, n, 3)
     assert gen(0, n_agents=4).n_agents == 4
 
 
@@ -794,7 +794,7 @@ def test_pillars_random_is_a_poisson_disk_field():
     assert d.min() >= scenarios.PILLAR_DIAGONAL + scenarios.PILLARS_MIN_GAP - 1e-5
     assert np.all((c[:, 0] >= 12) & (c[:, 0] <= 42) & (np.abs(c[:, 1]) <= 15))
     again = scenarios.pillars(7)
-    for name in W._fields():
+    for name in world_lib._fields():
         np.testing.assert_array_equal(
             np.asarray(getattr(w, name)), np.asarray(getattr(again, name))
         )
@@ -809,7 +809,7 @@ def test_pillars_random_is_a_poisson_disk_field():
         scenarios.pillars(0, layout="hex")
     # every pillar world is valid (starts clear of obstacles, goal inside the bounds)
     for seed in range(3):
-        W.validate_world(scenarios.pillars(seed))
+        world_lib.validate_world(scenarios.pillars(seed))
 
 
 def test_start_formations():
@@ -828,7 +828,7 @@ def test_start_formations():
         s = np.asarray(cube.starts)
         dist = np.linalg.norm(s[:, None] - s[None], axis=-1) + np.eye(len(s)) * 1e9
         assert dist.min() > 2.0
-        W.validate_world(cube)
+        world_lib.validate_world(cube)
         np.testing.assert_array_equal(np.asarray(cube.goal), np.asarray(flat.goal))
     with pytest.raises(ValueError, match="formation"):
         scenarios.wall(0, formation="sphere")
