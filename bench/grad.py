@@ -9,8 +9,8 @@ XLA temporary memory of the compiled call.
     PYTHONPATH=$PWD python bench/grad.py --horizon 10 --directions 2 --json docs/tuned/grad.json
     python bench/grad.py --table docs/tuned/grad.json     # the markdown table of docs/tuning.md
 
-Estimators (tune.Estimator): pathwise, clipped, trimmed (one vmapped per-scenario gradient
-call), truncated (last --truncate s), smoothed-orth-R (R random orthogonal direction sets,
+Estimators (tune_estimators.Estimator): pathwise, clipped, trimmed (one vmapped per-scenario
+gradient call), truncated (last --truncate s), smoothed-orth-R (R random orthogonal direction sets,
 antithetic, common random numbers; R = 1 and 2 and --directions from one call: the R = 1
 figures are the first set, "R=1 worst of K" the worst of the K single sets), smoothed-gauss
 (--pairs i.i.d. Gaussian antithetic pairs), mixed (pathwise vs smoothed-orth-1).
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import tune, use_all_cores
+from goflock_jax import tune, tune_estimators, tune_objective, use_all_cores
 from goflock_jax.params import make_params
 
 
@@ -77,15 +77,15 @@ def main(argv=None) -> int:
     ap.add_argument("--temperature", type=float, default=tune.TuneSettings.temperature)
     ap.add_argument("--tune", default="phi_n,phi_g,phi_o,sigma_s,beta")
     ap.add_argument("--steps", default="0.1,0.3", help="finite-difference steps h in z")
-    ap.add_argument("--sigma", type=float, default=tune.Estimator.sigma)
+    ap.add_argument("--sigma", type=float, default=tune_estimators.Estimator.sigma)
     ap.add_argument("--directions", type=int, default=4, help="orthogonal sets (max)")
     ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
-    ap.add_argument("--truncate", type=float, default=tune.Estimator.truncate_s)
+    ap.add_argument("--truncate", type=float, default=tune_estimators.Estimator.truncate_s)
     ap.add_argument("--tolerance", type=float, default=0.25)
     ap.add_argument(
         "--collision-weight",
         type=float,
-        default=tune.Objective.w_collision,
+        default=tune_objective.Objective.w_collision,
         help="the objective's collision step K (0: measure the smooth terms only)",
     )
     ap.add_argument("--json", metavar="FILE", help="write the measurements here")
@@ -103,11 +103,11 @@ def main(argv=None) -> int:
     settings = tune.TuneSettings(
         scenario="pillars", n_scenarios=args.scenarios, batch=args.scenarios,
         t_max=args.horizon, temperature=args.temperature, tuned=tuned,
-        objective=tune.Objective(w_collision=args.collision_weight),
+        objective=tune_objective.Objective(w_collision=args.collision_weight),
     )  # fmt: skip
     tune.validate_settings(settings)
     cfg = tune.tuning_config(settings)
-    obj, space, base = settings.objective, tune.GainSpace(tuned), make_params()
+    obj, space, base = settings.objective, tune_objective.GainSpace(tuned), make_params()
     t0 = time.perf_counter()
     batch = tune.build_scenarios(base, cfg, "pillars", args.scenarios, args.seed)
     jax.block_until_ready(batch.maps)
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     steps = [float(h) for h in args.steps.split(",")]
 
     def population(zs):
-        return tune.population_objective(zs, base, batch, cfg, obj, space)
+        return tune_objective.population_objective(zs, base, batch, cfg, obj, space)
 
     # forward: one batch at z0 (the cost unit), while form as the tuner's zeroth-order calls
     fwd, t_fwd, m_fwd = timed(population, z0[None])
@@ -132,29 +132,33 @@ def main(argv=None) -> int:
     est, cost, mem = {}, {}, {}
     # pathwise family from one per-scenario gradient call
     (terms_s, grads), t_path, m_path = timed(
-        lambda z: tune.per_scenario_grads(z, base, batch, cfg, obj, space), z0
+        lambda z: tune_estimators.per_scenario_grads(z, base, batch, cfg, obj, space), z0
     )
     grads = np.asarray(grads)
     for name in ("pathwise", "clipped", "trimmed"):
-        est[name] = np.asarray(tune.combine_pathwise(jnp.asarray(grads), name))
+        est[name] = np.asarray(tune_estimators.combine_pathwise(jnp.asarray(grads), name))
         cost[name], mem[name] = t_path / t_fwd, m_path
     scan_loss = float(np.mean(terms_s.total))
     (_, g_tr), t_tr, m_tr = timed(
-        lambda z: tune.per_scenario_grads(z, base, batch, cfg, obj, space, args.truncate), z0
+        lambda z: tune_estimators.per_scenario_grads(
+            z, base, batch, cfg, obj, space, args.truncate
+        ),
+        z0,
     )
     est["truncated"] = np.asarray(jnp.mean(g_tr, axis=0))
     cost["truncated"], mem["truncated"] = t_tr / t_fwd, m_tr
 
     # smoothed, orthogonal sets: one call with every set, the estimates of the first R sets
     sig, big_r = args.sigma, args.directions
-    u = tune.smoothing_directions(jax.random.PRNGKey(1), n, big_r)
+    u = tune_estimators.smoothing_directions(jax.random.PRNGKey(1), n, big_r)
     zs = jnp.concatenate([z0[None], z0 + sig * u, z0 - sig * u])
     sm_terms, t_sm, m_sm = timed(population, zs)
     j = u.shape[0]
     up, down = np.asarray(sm_terms.total[1 : 1 + j]), np.asarray(sm_terms.total[1 + j :])
     per_set = [
-        np.asarray(tune.smoothed_from_losses(u[r * n : (r + 1) * n], up[r * n : (r + 1) * n],
-                                             down[r * n : (r + 1) * n], sig))
+        np.asarray(tune_estimators.smoothed_from_losses(
+            u[r * n : (r + 1) * n], up[r * n : (r + 1) * n], down[r * n : (r + 1) * n], sig
+        ))
         for r in range(big_r)
     ]  # fmt: skip
     t_member = t_sm / zs.shape[0]
@@ -168,9 +172,11 @@ def main(argv=None) -> int:
     zg = jnp.concatenate([z0[None], z0 + sig * eps, z0 - sig * eps])
     g_terms, t_g, m_g = timed(population, zg)
     gp, gm = g_terms.total[1 : 1 + args.pairs], g_terms.total[1 + args.pairs :]
-    est["smoothed-gauss"] = np.asarray(tune.smoothed_from_losses(eps, gp, gm, sig))
+    est["smoothed-gauss"] = np.asarray(tune_estimators.smoothed_from_losses(eps, gp, gm, sig))
     cost["smoothed-gauss"], mem["smoothed-gauss"] = t_g / t_fwd, m_g
-    est["mixed"] = np.asarray(tune.mix(jnp.asarray(est["pathwise"]), jnp.asarray(per_set[0])))
+    est["mixed"] = np.asarray(
+        tune_estimators.mix(jnp.asarray(est["pathwise"]), jnp.asarray(per_set[0]))
+    )
     cost["mixed"] = cost["pathwise"] + cost["smoothed-orth-1"]
     mem["mixed"] = max(m_path or 0, m_sm or 0)
 

@@ -219,7 +219,7 @@ def study_from_args(args):
 
 
 def _add_tune_parser(sub) -> None:
-    from goflock_jax import tune
+    from goflock_jax import tune, tune_estimators
 
     d = tune.TuneSettings()
     t = sub.add_parser("tune", help="tune the gains (gradient or evolution strategy)")
@@ -246,7 +246,7 @@ def _add_tune_parser(sub) -> None:
     t.add_argument(
         "--estimator",
         default=e.name,
-        help=f"grad: gradient estimator, one of {list(tune.ESTIMATORS)}",
+        help=f"grad: gradient estimator, one of {list(tune_estimators.ESTIMATORS)}",
     )
     t.add_argument(
         "--smooth-sigma",
@@ -279,7 +279,7 @@ def _add_tune_parser(sub) -> None:
 def tune_from_args(args):
     """(TuneSettings, initial Params, out path, holdout seed) from parsed arguments; every
     check runs here, before anything compiles."""
-    from goflock_jax import scenarios, tune
+    from goflock_jax import scenarios, tune, tune_estimators
 
     if args.method not in tune.METHODS:
         raise ValueError(f"--method {args.method!r}; allowed: {list(tune.METHODS)}")
@@ -301,7 +301,7 @@ def tune_from_args(args):
         batch=args.batch, steps=steps, seed=args.seed, t_max=args.horizon,
         temperature=args.temperature, lr=args.lr, clip=args.clip, popsize=args.popsize,
         sigma=args.sigma, tuned=tuned, n_agents=args.agents,
-        estimator=tune.Estimator(
+        estimator=tune_estimators.Estimator(
             name=args.estimator, sigma=args.smooth_sigma, directions=args.directions
         ),
         n_val=args.validation, val_seed=args.validation_seed, val_every=args.validate_every,

@@ -1,44 +1,15 @@
 """Tuning the gains over batches of scenarios: gradient descent (optax) through the smooth,
 differentiable rollout, and evolution strategies (evosax) on the exact one.
 
-Objective (one scenario, averaged over the T ticks of a fixed horizon; then over scenarios):
+The objective (`tune_objective`: the loss terms, and the coordinates z the methods search)
+and the gradient estimators (`tune_estimators`) have their own modules; this one holds the
+settings, the scenario sets, the methods and the files of a tuning study.
 
-    L = w_progress · P + w_obstacle · O + w_interagent · C + w_spacing · S + w_alignment · A
-
-    P  progress: (1/TM) Σ_t Σ_i |x_i(t) - g| / |x_i(0) - g|, the remaining fraction of each
-       drone's distance to the goal, integrated over time (a smooth proxy of time to goal: a
-       flock that flies straight at constant speed halves it by arriving twice as fast)
-    O  obstacle: (1/TM) Σ_t Σ_i relu(d_obs - sd(x_i(t)))² / d_obs², sd the exact signed distance
-       to the obstacles (geometry.signed_distance), d_obs = ``Objective.obstacle_margin``
-    C  inter-agent: (1/TM) Σ_t Σ_i Σ_{j≠i} relu(d_int - |x_i - x_j|)² / d_int²
-    S  spacing band: (1/TM) Σ_t Σ_i relu(|n_i(t) - τ_ref| - b)² / τ_ref², n_i the distance to
-       the nearest other drone: zero while every drone keeps its nearest neighbour within
-       τ_ref ± b (the paper's τ = 3 m unless set; fixed, so tuning τ cannot move the target)
-    A  alignment: (1/T) Σ_t (1 - CS~(t)), CS~ the cosine similarity of each velocity with the
-       mean velocity with a 0.1 m/s softening of both norms (so 0/0 at rest is 0, smoothly)
-
-Both margins sit above the 0.30 m collision radius, so the penalty rises before a collision and
-its gradient points away from it. All terms are smooth functions of the trajectory; the rollout
-is smooth in the gains when ``Config.smooth_temperature`` > 0 (apf.py: logistic dead band and
-eq. 5 gate, softplus for max(·,0), soft-min for eq. 3 and the φmax clamp, soft neighbour
-weights). Percepts (w1..w4, goal visibility) are ``stop_gradient`` (docs/architecture.md): the
-gradient treats the waypoints as given and follows the gains through APF and dynamics. While tuning,
-``collision_response`` is "pass" (or "contact" when set; never "stop": a collision would freeze
-the flock, a step the gradient cannot see) and the horizon is short (``TuneSettings.t_max``,
-20 s: the flock is then mid-way through the pillars), so every scenario runs the same number of
-ticks.
-
-Tuned gains and their reparametrisation (unconstrained z ∈ R^n → valid gains, both methods
-search in z): φn, φg, φo, τ, σs = exp(z) (positive; Adam's steps are relative changes);
-β = τ · sigmoid(z) (0 ≤ β < τ, validate_params' constraint). Not tuned by default: φmax (the
-speed limit, the paper's experimental variable: tuning it would just fly faster) and never δ
-(the obstacle inflation enters perception only, so it has no gradient). ``--tune`` picks a
-subset, φmax included.
-
-Gradient tuning: optax.chain(clip_by_global_norm, adam) on an estimate (`Estimator`) of the
-gradient of the mean objective of a minibatch of ``batch`` training scenarios per step (smooth
-form): randomized smoothing (zeroth order, the default), or autodiff through ``rollout_scan``
-(jax.checkpoint per perception period), plain, per-scenario clipped, trimmed or truncated.
+Gradient tuning: optax.chain(clip_by_global_norm, adam) on an estimate of the gradient of the
+mean objective of a minibatch of ``batch`` training scenarios per step (smooth form), by
+``TuneSettings.estimator`` (`tune_estimators.Estimator`: randomized smoothing, zeroth order, the
+default; or autodiff through ``rollout_scan``, plain, per-scenario clipped, trimmed or
+truncated).
 Evolution strategies (CMA-ES, SNES, OpenAI-ES from evosax): each generation evaluates the
 population (plus the current mean, logged as "loss") on one minibatch of ``batch`` scenarios
 shared by every member (common random numbers) in one vmapped call of the exact form
@@ -58,7 +29,6 @@ import dataclasses
 import json
 import math
 import time
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -67,201 +37,19 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from goflock_jax import geometry, scenarios
+from goflock_jax import geometry, scenarios, tune_estimators, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_params
 from goflock_jax.extras import require
-from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config, make_params, params_to_dict, validate_config
-from goflock_jax.sim import initial_perception, rollout, rollout_scan
+from goflock_jax.sim import initial_perception
 from goflock_jax.types import (
-    PARAM_DEFAULTS,
     Params,
-    Trajectory,
     World,
-    pytree_dataclass,
-    replace,
 )
 
 METHODS = ("grad", "cmaes", "snes", "openes")
 ES_METHODS = METHODS[1:]
-TUNABLE = ("phi_n", "phi_g", "phi_o", "tau", "sigma_s", "beta", "phi_max")  # never delta
-DEFAULT_TUNED = ("phi_n", "phi_g", "phi_o", "tau", "sigma_s", "beta")
-_Z_CLIP = 12.0  # |z| cap: exp(±12) spans 6e-6..1.6e5, sigmoid(12) < 1 in float32
-
-
-# ----------------------------------------------------------------------------------------------
-# Objective
-
-
-@dataclasses.dataclass(frozen=True)
-class Objective:
-    """Weights and margins of the tuning loss (see the module docstring).
-
-    obstacle_margin  d_obs (m): drone centre to obstacle surface below which O grows
-    agent_margin     d_int (m): drone centre to drone centre below which C grows
-    tau_ref          τ_ref (m): the spacing the flock should keep (paper: τ = 3 m)
-    band             b (m): half width of the free spacing band around τ_ref
-    align_eps        softening of the speeds in A (m/s)
-    w_collision      penalty per scenario with a collision (an obstacle or another drone's
-                     centre within collision_radius of a drone's centre, at any tick): 25, so
-                     one collision in a batch of B costs 25/B, more than the whole progress
-                     P can gain on it (P ≤ 1 per scenario; tuning gains ~0.1). A step of the
-                     exact rollout: zero pathwise gradient; the smoothed estimator sees it.
-    """
-
-    w_progress: float = 1.0
-    w_obstacle: float = 50.0
-    w_interagent: float = 50.0
-    w_spacing: float = 1.0
-    w_alignment: float = 0.1
-    obstacle_margin: float = 0.75
-    agent_margin: float = 0.75
-    tau_ref: float = PARAM_DEFAULTS["tau"]
-    band: float = 1.0
-    align_eps: float = 0.1
-    w_collision: float = 25.0
-    collision_radius: float = 0.30
-
-
-@pytree_dataclass
-class LossTerms:
-    """The objective's terms (f32[], or f32[B] per scenario) and their weighted sum."""
-
-    total: jax.Array
-    progress: jax.Array
-    obstacle: jax.Array
-    interagent: jax.Array
-    spacing: jax.Array
-    alignment: jax.Array
-    collision: jax.Array
-
-
-TERM_NAMES = tuple(f.name for f in dataclasses.fields(LossTerms))
-
-
-def trajectory_loss(objective: Objective, world: World, traj: Trajectory) -> LossTerms:
-    """The objective of one scenario's trajectory (pos/vel f32[T,M,3]); differentiable."""
-    ob = objective
-    pos, vel = traj.pos, traj.vel
-    starts = world.starts.astype(pos.dtype)
-    m = pos.shape[-2]
-    d0 = jnp.maximum(safe_norm(starts - world.goal), 1e-3)
-    progress = jnp.mean(safe_norm(pos - world.goal) / d0)
-
-    # One tick at a time, rematerialised on the backward pass: the per-primitive distances of
-    # every tick would otherwise be kept for the backward pass (~28 MB per pillars scenario).
-    tick_sd = jax.checkpoint(jax.vmap(lambda p: geometry.signed_distance(world, p)))
-    sd = jax.lax.map(tick_sd, pos)
-    obstacle = jnp.mean(jnp.maximum(ob.obstacle_margin - sd, 0.0) ** 2) / ob.obstacle_margin**2
-
-    eye = jnp.eye(m, dtype=bool)
-    d = safe_norm(pos[..., :, None, :] - pos[..., None, :, :])  # [T,M,M]
-    close = jnp.where(eye, 0.0, jnp.maximum(ob.agent_margin - d, 0.0) ** 2)
-    interagent = jnp.mean(jnp.sum(close, axis=-1)) / ob.agent_margin**2
-    if m > 1:
-        nearest = jnp.min(jnp.where(eye, jnp.inf, d), axis=-1)  # [T,M]
-        off = jnp.maximum(jnp.abs(nearest - ob.tau_ref) - ob.band, 0.0)
-        spacing = jnp.mean(off**2) / ob.tau_ref**2
-    else:
-        spacing = jnp.zeros((), pos.dtype)
-
-    mean_v = jnp.mean(vel, axis=-2, keepdims=True)
-    eps2 = ob.align_eps**2
-    cos = jnp.sum(vel * mean_v, -1) / jnp.sqrt(
-        (jnp.sum(vel * vel, -1) + eps2) * (jnp.sum(mean_v * mean_v, -1) + eps2)
-    )
-    alignment = 1.0 - jnp.mean(cos)
-    closest = jnp.minimum(jnp.min(traj.min_obstacle), jnp.min(traj.min_interagent))
-    collision = jax.lax.stop_gradient((closest < ob.collision_radius).astype(pos.dtype))
-    total = (
-        ob.w_progress * progress + ob.w_obstacle * obstacle + ob.w_interagent * interagent
-        + ob.w_spacing * spacing + ob.w_alignment * alignment + ob.w_collision * collision
-    )  # fmt: skip
-    return LossTerms(total, progress, obstacle, interagent, spacing, alignment, collision)
-
-
-def scenario_losses(
-    params: Params, cfg: Config, objective: Objective, worlds: World, keys, maps, form="scan"
-) -> LossTerms:
-    """Per-scenario LossTerms (leaves f32[B]) of a batch: worlds/keys/maps stacked on axis 0.
-
-    form "scan": `rollout_scan` (differentiable; smooth when cfg.smooth_temperature > 0);
-    "while": `rollout` (forward only, stops when every scenario has ended).
-    maps: the batch's `initial_perception` states (see `precompute_maps`), or None.
-    """
-    if form not in ("scan", "while"):
-        raise ValueError(f"form {form!r}; allowed: ['scan', 'while']")
-    check_params(params, cfg)
-    run = {"scan": rollout_scan, "while": rollout}[form]
-
-    def one(w, k, mp):
-        return trajectory_loss(objective, w, run(params, cfg, w, k, mp))
-
-    return jax.vmap(one)(worlds, keys, maps)
-
-
-def batch_objective(params, cfg, objective, worlds, keys, maps, form="scan") -> LossTerms:
-    """Mean over the batch of `scenario_losses` (leaves f32[])."""
-    terms = scenario_losses(params, cfg, objective, worlds, keys, maps, form)
-    return jax.tree_util.tree_map(jnp.mean, terms)
-
-
-# ----------------------------------------------------------------------------------------------
-# Reparametrisation
-
-
-@dataclasses.dataclass(frozen=True)
-class GainSpace:
-    """Unconstrained coordinates z f32[n] of the tuned gains (order: ``tuned``); the other
-    fields come from ``base``. Positive gains are exp(z); β = τ · sigmoid(z), so β < τ."""
-
-    tuned: tuple[str, ...] = DEFAULT_TUNED
-
-    def __post_init__(self):
-        check_tuned(self.tuned)
-
-    def to_params(self, z: jax.Array, base: Params) -> Params:
-        z = jnp.clip(jnp.asarray(z, jnp.float32), -_Z_CLIP, _Z_CLIP)
-        values = {f.name: getattr(base, f.name) for f in dataclasses.fields(Params)}
-        for i, name in enumerate(self.tuned):
-            if name != "beta":
-                values[name] = jnp.exp(z[i])
-        if "beta" in self.tuned:
-            values["beta"] = values["tau"] * jax.nn.sigmoid(z[self.tuned.index("beta")])
-        return Params(**values)
-
-    def from_params(self, params: Params) -> jax.Array:
-        """Inverse of `to_params` on its range: a gain of 0 (allowed for φn, φo) maps to
-        z = -_Z_CLIP, exp(-12) ≈ 6e-6, the smallest value exp(z) takes here; β/τ outside
-        [1e-5, 1 - 1e-5] to the nearest end."""
-        out = []
-        for name in self.tuned:
-            if name == "beta":
-                r = float(params.beta) / float(params.tau)
-                r = min(max(r, 1e-5), 1.0 - 1e-5)
-                out.append(math.log(r / (1.0 - r)))
-            else:
-                value = float(getattr(params, name))
-                out.append(math.log(value) if value > math.exp(-_Z_CLIP) else -_Z_CLIP)
-        return jnp.asarray(out, jnp.float32)
-
-
-def check_tuned(tuned) -> tuple[str, ...]:
-    tuned = tuple(tuned)
-    if not tuned:
-        raise ValueError("--tune: name at least one gain")
-    for name in tuned:
-        if name == "delta":
-            raise ValueError(
-                "--tune delta: δ enters perception only (stop-gradient, no effect on APF); "
-                f"tunable: {list(TUNABLE)}"
-            )
-        if name not in TUNABLE:
-            raise ValueError(f"--tune {name!r}: unknown gain; tunable: {list(TUNABLE)}")
-    if len(set(tuned)) != len(tuned):
-        raise ValueError(f"--tune {','.join(tuned)}: a gain is named twice")
-    return tuned
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,8 +71,9 @@ class TuneSettings:
     temperature  smooth-surrogate temperature of the gradient method (ES use the exact form)
     lr, clip     Adam learning rate (in z: relative change per step) and global-norm clip
     popsize      ES population; sigma: initial ES step size in z
-    estimator    the grad method's gradient estimator (`Estimator`; bench/grad.py measures
-                 them against finite differences, docs/tuning.md has the table)
+    estimator    the grad method's gradient estimator (`tune_estimators.Estimator`;
+                 bench/grad.py measures them against finite differences, docs/tuning.md has
+                 the table)
     n_val        validation scenarios (0: none), seed ``val_seed`` (default seed + 1000),
                  evaluated on the exact objective (temperature 0) every ``val_every`` steps
                  and after the last; the tuned gains are the best validated ones
@@ -303,10 +92,12 @@ class TuneSettings:
     clip: float = 1.0
     popsize: int = 12
     sigma: float = 0.2
-    tuned: tuple[str, ...] = DEFAULT_TUNED
+    tuned: tuple[str, ...] = tune_objective.DEFAULT_TUNED
     n_agents: int | None = None
-    objective: Objective = Objective()
-    estimator: Estimator = dataclasses.field(default_factory=lambda: Estimator())
+    objective: tune_objective.Objective = tune_objective.Objective()
+    estimator: tune_estimators.Estimator = dataclasses.field(
+        default_factory=lambda: tune_estimators.Estimator()
+    )
     n_val: int = 64
     val_seed: int | None = None
     val_every: int = 5
@@ -354,9 +145,11 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
             raise ValueError(f"{flag} {value!r} must be an integer in [{low}, inf)")
     if s.n_val and s.validation_seed == s.seed:
         raise ValueError(f"--validation-seed {s.validation_seed} must differ from --seed")
-    if not isinstance(s.estimator, Estimator):
-        raise ValueError(f"TuneSettings.estimator must be an Estimator, not {s.estimator!r}")
-    check_tuned(s.tuned)
+    if not isinstance(s.estimator, tune_estimators.Estimator):
+        raise ValueError(
+            f"TuneSettings.estimator must be a tune_estimators.Estimator, not {s.estimator!r}"
+        )
+    tune_objective.check_tuned(s.tuned)
     tuning_config(s)  # Config checks
     return s
 
@@ -384,23 +177,6 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
     )  # fmt: skip
     cfg = dataclasses.replace(Config(), **over)
     return validate_config(cfg)
-
-
-@pytree_dataclass
-class ScenarioSet:
-    """A batch of scenarios with their noise keys and precomputed known maps (axis 0 = B)."""
-
-    worlds: World
-    keys: jax.Array
-    maps: object
-
-    @property
-    def size(self) -> int:
-        return self.keys.shape[0]
-
-    def take(self, idx) -> ScenarioSet:
-        idx = jnp.asarray(idx)
-        return jax.tree_util.tree_map(lambda x: x[idx], self)
 
 
 def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[World, jax.Array]:
@@ -436,15 +212,15 @@ def precompute_maps(params: Params, cfg: Config, worlds: World, keys, chunk: int
 
 def build_scenarios(
     params: Params, cfg: Config, scenario: str, n: int, seed: int, n_agents=None
-) -> ScenarioSet:
+) -> tune_objective.ScenarioSet:
     worlds, keys = scenario_worlds(scenario, n, seed, n_agents)
-    return ScenarioSet(worlds, keys, precompute_maps(params, cfg, worlds, keys))
+    return tune_objective.ScenarioSet(worlds, keys, precompute_maps(params, cfg, worlds, keys))
 
 
 class LazyScenarios:
     """A large training set whose known maps are computed the first time a minibatch draws a
     scenario (0.6-1.2 s each: a 512-scenario set would spend minutes on maps never used).
-    ``take(idx)`` returns a `ScenarioSet`, as `ScenarioSet.take` does."""
+    ``take(idx)`` returns a `tune_objective.ScenarioSet`, as its ``take`` does."""
 
     def __init__(self, params, cfg, scenario: str, n: int, seed: int, n_agents=None, chunk=8):
         self.params, self.cfg, self.chunk = params, cfg, chunk
@@ -455,7 +231,7 @@ class LazyScenarios:
     def size(self) -> int:
         return self.keys.shape[0]
 
-    def take(self, idx) -> ScenarioSet:
+    def take(self, idx) -> tune_objective.ScenarioSet:
         idx = [int(i) for i in np.asarray(idx)]
         missing = sorted(set(idx) - set(self.maps))
         if missing:
@@ -465,7 +241,7 @@ class LazyScenarios:
             for j, i in enumerate(missing):
                 self.maps[i] = jax.tree_util.tree_map(lambda x, j=j: x[j], maps)
         sel = jnp.asarray(idx)
-        return ScenarioSet(
+        return tune_objective.ScenarioSet(
             jax.tree_util.tree_map(lambda x: x[sel], self.worlds), self.keys[sel],
             jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[self.maps[i] for i in idx]),
         )  # fmt: skip
@@ -496,7 +272,7 @@ class TuneResult:
 
 def _log_row(step, terms, params, t0, sims, extra=None) -> dict:
     row = {"step": step, "loss": float(terms.total)}
-    row |= {f"term_{k}": float(getattr(terms, k)) for k in TERM_NAMES[1:]}
+    row |= {f"term_{k}": float(getattr(terms, k)) for k in tune_objective.TERM_NAMES[1:]}
     row |= {k: float(v) for k, v in params_to_dict(params).items() if k != "delta"}
     row |= extra or {}
     row |= {"elapsed_s": time.perf_counter() - t0, "simulations": sims}
@@ -507,13 +283,15 @@ class Validator:
     """The exact objective (temperature 0, while-loop rollouts, the tuning horizon) of gains on
     a fixed validation set, and the best gains seen so far (lowest validated total)."""
 
-    def __init__(self, settings: TuneSettings, val: ScenarioSet, cfg_exact: Config):
+    def __init__(self, settings: TuneSettings, val: tune_objective.ScenarioSet, cfg_exact: Config):
         self.val = val
         self.best_total, self.best_params, self.best_step = math.inf, None, None
         self.best_terms, self.history = None, []
         obj = settings.objective
         self._fn = jax.jit(
-            lambda p, b: batch_objective(p, cfg_exact, obj, b.worlds, b.keys, b.maps, "while")
+            lambda p, b: tune_objective.batch_objective(
+                p, cfg_exact, obj, b.worlds, b.keys, b.maps, "while"
+            )
         )
 
     def __call__(self, step: int, params: Params) -> dict:
@@ -540,14 +318,14 @@ def _validate(validator, step, last, every, params) -> dict:
 def tune(
     settings: TuneSettings, initial: Params | None = None, train=None,
     progress: bool = True, log_path: str | Path | None = None, cfg: Config | None = None,
-    val: ScenarioSet | None = None,
+    val: tune_objective.ScenarioSet | None = None,
 ) -> TuneResult:  # fmt: skip
     """Run one tuning (``settings.method``) from ``initial`` (paper defaults) over ``train``
-    (a `ScenarioSet` or `LazyScenarios`; built from the settings when None, with its maps
-    computed as minibatches draw them). Validation on ``val`` (built from the settings when
-    train is None and settings.n_val > 0). Writes the log CSV after every step when log_path.
-    cfg: the rollouts' Config (default `tuning_config(settings)`; given with ``train`` for
-    hand-built scenario sets)."""
+    (a `tune_objective.ScenarioSet` or `LazyScenarios`; built from the settings when None,
+    with its maps computed as minibatches draw them). Validation on ``val`` (built from the
+    settings when train is None and settings.n_val > 0). Writes the log CSV after every step
+    when log_path. cfg: the rollouts' Config (default `tuning_config(settings)`; given with
+    ``train`` for hand-built scenario sets)."""
     validate_settings(settings)
     initial = make_params() if initial is None else initial
     cfg = tuning_config(settings) if cfg is None else validate_config(cfg)
@@ -588,191 +366,8 @@ def _minibatches(settings: TuneSettings, n: int):
         yield np.sort(rng.choice(n, size=settings.batch, replace=False))
 
 
-@partial(jax.jit, static_argnames=("cfg", "objective", "space"))
-def objective_and_grad(z, base: Params, batch: ScenarioSet, cfg, objective, space):
-    """((total, LossTerms), d total / d z) of the mean objective over a batch (scan form; the
-    smooth surrogates are on when cfg.smooth_temperature > 0). One compile per (cfg,
-    objective, space, batch shape), shared by every caller."""
-
-    def loss_fn(z):
-        params = space.to_params(z, base)
-        terms = batch_objective(params, cfg, objective, batch.worlds, batch.keys, batch.maps)
-        return terms.total, terms
-
-    return jax.value_and_grad(loss_fn, has_aux=True)(z)
-
-
-# ----------------------------------------------------------------------------------------------
-# Gradient estimators of the batch-mean objective (bench/grad.py measures them against central
-# differences; the tuner's grad method uses ``TuneSettings.estimator``)
-
-ESTIMATORS = ("smoothed", "pathwise", "clipped", "trimmed", "truncated", "mixed")
-
-
-@dataclasses.dataclass(frozen=True)
-class Estimator:
-    """How the gradient method estimates d L / d z (z: `GainSpace` coordinates).
-
-    smoothed   zeroth order: the gradient of L smoothed over a ball of radius σ√n in z
-               (per-coordinate spread ≈ σ), unbiased: Σ_j u_j (L(z + σu_j) − L(z − σu_j)) /
-               (2σ · directions), u_j = √n × the rows of ``directions`` random orthogonal
-               matrices (antithetic pairs; every perturbation on the same scenarios and
-               noise keys: common random numbers). Exact for a linear L. Cost: 2n·directions
-               + 1 forward batches (the +1 is L(z) itself, for the log).
-    pathwise   autodiff through the rollout (``rollout_scan``, checkpointed): ~1.3 forwards
-    clipped    pathwise, each scenario's gradient clipped to the batch's median norm
-    trimmed    pathwise, per coordinate the mean of the scenarios' gradients without the
-               ``trim`` fraction at each end
-    truncated  pathwise through the last ``truncate_s`` seconds only (earlier periods see
-               the gains as constants)
-    mixed      pathwise where it has the sign of the smoothed estimate and is within a
-               factor 2 of it, else the smoothed estimate (costs both)
-    """
-
-    name: str = "smoothed"
-    sigma: float = 0.1
-    directions: int = 1
-    trim: float = 0.125
-    truncate_s: float = 5.0
-
-    def __post_init__(self):
-        if self.name not in ESTIMATORS:
-            raise ValueError(f"--estimator {self.name!r}; allowed: {list(ESTIMATORS)}")
-        if not (math.isfinite(self.sigma) and self.sigma > 0):
-            raise ValueError(f"--smooth-sigma {self.sigma!r} must be a finite number in (0, inf)")
-        if not (isinstance(self.directions, int) and self.directions >= 1):
-            raise ValueError(f"--directions {self.directions!r} must be an integer in [1, inf)")
-        if not 0 <= self.trim < 0.5:
-            raise ValueError(f"Estimator.trim {self.trim!r} must be in [0, 0.5)")
-        if not (math.isfinite(self.truncate_s) and self.truncate_s > 0):
-            raise ValueError(f"Estimator.truncate_s {self.truncate_s!r} must be in (0, inf)")
-
-    @property
-    def pathwise(self) -> bool:
-        return self.name != "smoothed"
-
-    @property
-    def zeroth_order(self) -> bool:
-        return self.name in ("smoothed", "mixed")
-
-
-def smoothing_directions(key, n: int, directions: int) -> jax.Array:
-    """f32[directions·n, n]: rows of `directions` random orthogonal matrices, scaled by √n
-    (so E[u uᵀ] = I, and Σ over one matrix of u uᵀ g / n = g exactly)."""
-    mats = []
-    for k in jax.random.split(key, directions):
-        q, r = jnp.linalg.qr(jax.random.normal(k, (n, n)))
-        mats.append(q * jnp.sign(jnp.diag(r))[None, :])  # Haar: fix the QR sign convention
-    return jnp.concatenate([m.T for m in mats]) * math.sqrt(n)
-
-
-def smoothed_from_losses(u, up, down, sigma: float) -> jax.Array:
-    """The smoothed estimate from the losses L(z ± σu_j) (f32[J] each) of directions u."""
-    return jnp.mean(u * ((up - down) / (2.0 * sigma))[:, None], axis=0)
-
-
-def truncated_rollout_scan(params, cfg, world, key, perception_state, truncate_s: float):
-    """`sim.rollout_scan` whose gradient flows through the last ``truncate_s`` seconds only:
-    the periods before see stop_gradient(params), so the state entering the last periods is a
-    constant of the gains (truncated backpropagation). Forward values equal rollout_scan's."""
-    from goflock_jax import sim
-
-    n_periods = sim._n_periods(cfg)
-    first = n_periods - max(1, round(truncate_s * cfg.perception_hz))
-    frozen = jax.lax.stop_gradient(params)
-    carry0 = sim._initial_carry(params, cfg, world, key, perception_state)
-    pstate = carry0.perception
-
-    @jax.checkpoint
-    def body(carry, k):
-        live = k >= first
-        p = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), params, frozen)
-        carry = replace(carry, perception=pstate)
-        carry, record = sim._period(p, cfg, world, key, k, carry)
-        return replace(carry, perception=None), record
-
-    carry0 = replace(carry0, perception=None)
-    final, records = jax.lax.scan(body, carry0, jnp.arange(n_periods))
-    return sim._trajectory(records, final.converged)
-
-
-@partial(jax.jit, static_argnames=("cfg", "objective", "space", "truncate_s"))
-def per_scenario_grads(z, base: Params, batch: ScenarioSet, cfg, objective, space,
-                       truncate_s: float | None = None):  # fmt: skip
-    """(LossTerms f32[B], d total_b / d z f32[B,n]): each scenario's pathwise gradient (their
-    mean is the pathwise gradient of the batch mean); truncated when truncate_s is given."""
-
-    def one(w, k, mp):
-        def loss(z):
-            params = space.to_params(z, base)
-            if truncate_s is None:
-                traj = rollout_scan(params, cfg, w, k, mp)
-            else:
-                traj = truncated_rollout_scan(params, cfg, w, k, mp, truncate_s)
-            terms = trajectory_loss(objective, w, traj)
-            return terms.total, terms
-
-        (_, terms), g = jax.value_and_grad(loss, has_aux=True)(z)
-        return terms, g
-
-    return jax.vmap(one)(batch.worlds, batch.keys, batch.maps)
-
-
-def combine_pathwise(grads: jax.Array, name: str, trim: float = 0.125) -> jax.Array:
-    """Batch gradient f32[n] from per-scenario gradients f32[B,n]: plain mean (pathwise,
-    truncated), mean after clipping each to the median norm (clipped), trimmed mean."""
-    if name in ("pathwise", "truncated", "mixed"):
-        return jnp.mean(grads, axis=0)
-    if name == "clipped":
-        norms = jnp.linalg.norm(grads, axis=1)
-        cap = jnp.median(norms)
-        scale = jnp.minimum(1.0, cap / jnp.maximum(norms, 1e-30))
-        return jnp.mean(grads * scale[:, None], axis=0)
-    if name == "trimmed":
-        b = grads.shape[0]
-        cut = int(math.floor(trim * b))
-        srt = jnp.sort(grads, axis=0)
-        return jnp.mean(srt[cut : b - cut], axis=0)
-    raise ValueError(f"combine_pathwise: {name!r} is not a pathwise estimator")
-
-
-def mix(pathwise: jax.Array, smoothed: jax.Array) -> jax.Array:
-    """Per coordinate: pathwise where it agrees in sign with the smoothed estimate and is
-    within a factor 2 of it, else the smoothed one."""
-    ratio = pathwise / jnp.where(smoothed == 0, 1e-30, smoothed)
-    return jnp.where((ratio > 0.5) & (ratio < 2.0), pathwise, smoothed)
-
-
-def estimate_gradient(
-    est: Estimator, z, base: Params, batch: ScenarioSet, cfg: Config, objective: Objective,
-    space: GainSpace, key,
-) -> tuple[LossTerms, jax.Array, int]:  # fmt: skip
-    """(LossTerms at z (batch means), gradient estimate f32[n], forward batches used)."""
-    z = jnp.asarray(z, jnp.float32)
-    mean = partial(jax.tree_util.tree_map, lambda x: jnp.mean(x, axis=0))
-    out_terms, path, smooth, used = None, None, None, 0
-    if est.pathwise:
-        trunc = est.truncate_s if est.name == "truncated" else None
-        terms, grads = per_scenario_grads(z, base, batch, cfg, objective, space, trunc)
-        out_terms, path = mean(terms), combine_pathwise(grads, est.name, est.trim)
-        used += 1
-    if est.zeroth_order:
-        u = smoothing_directions(key, z.shape[0], est.directions)
-        zs = jnp.concatenate([z[None], z + est.sigma * u, z - est.sigma * u])
-        terms = population_objective(zs, base, batch, cfg, objective, space)
-        j = u.shape[0]
-        smooth = smoothed_from_losses(u, terms.total[1 : 1 + j], terms.total[1 + j :], est.sigma)
-        out_terms = out_terms or jax.tree_util.tree_map(lambda x: x[0], terms)
-        used += zs.shape[0]
-    if est.name == "smoothed":
-        return out_terms, smooth, used
-    if est.name == "mixed":
-        return out_terms, mix(path, smooth), used
-    return out_terms, path, used
-
-
 def _tune_grad(settings, cfg, initial, train, progress, log_path, t0, validator=None):
-    space = GainSpace(settings.tuned)
+    space = tune_objective.GainSpace(settings.tuned)
     est = settings.estimator
     opt = optax.chain(optax.clip_by_global_norm(settings.clip), optax.adam(settings.lr))
     update = jax.jit(opt.update)
@@ -787,7 +382,7 @@ def _tune_grad(settings, cfg, initial, train, progress, log_path, t0, validator=
         batch = train.take(next(batches))
         params = space.to_params(z, initial)
         extra = _validate(validator, k, False, settings.val_every, params)
-        terms, grad, used = estimate_gradient(
+        terms, grad, used = tune_estimators.estimate_gradient(
             est, z, initial, batch, cfg, settings.objective, space, jax.random.fold_in(key, k)
         )
         updates, opt_state = update(grad, opt_state, z)
@@ -835,22 +430,8 @@ def make_strategy(method: str, popsize: int, n_dims: int, sigma: float, lr: floa
     return es, es_params
 
 
-@partial(jax.jit, static_argnames=("cfg", "objective", "space"))
-def population_objective(zs, base: Params, batch: ScenarioSet, cfg, objective, space):
-    """LossTerms (leaves f32[P]) of every candidate zs f32[P,n], each the mean over the batch:
-    the P × B rollouts in one vmapped call (while-loop form, the known maps shared)."""
-
-    def member(z):
-        params = space.to_params(z, base)
-        return batch_objective(
-            params, cfg, objective, batch.worlds, batch.keys, batch.maps, form="while"
-        )
-
-    return jax.vmap(member)(zs)
-
-
 def _tune_es(settings, cfg, initial, train, progress, log_path, t0, validator=None):
-    space = GainSpace(settings.tuned)
+    space = tune_objective.GainSpace(settings.tuned)
     es, es_params = make_strategy(
         settings.method, settings.popsize, len(space.tuned), settings.sigma, settings.lr
     )
@@ -867,7 +448,9 @@ def _tune_es(settings, cfg, initial, train, progress, log_path, t0, validator=No
         extra = _validate(validator, g, False, settings.val_every, space.to_params(mean, initial))
         batch = train.take(next(batches))
         zs = jnp.concatenate([mean[None], pop])
-        terms = population_objective(zs, initial, batch, cfg, settings.objective, space)
+        terms = tune_objective.population_objective(
+            zs, initial, batch, cfg, settings.objective, space
+        )
         fitness = terms.total[1:]
         state, _ = es.tell(k_tell, pop, fitness, state, es_params)
         sims += (settings.popsize + 1) * settings.batch
@@ -904,7 +487,7 @@ def evaluate_objective(
     first = next(iter(params_by_name.values()))
     scen = build_scenarios(first, cfg, settings.scenario, n, seed, settings.n_agents)
     fn = jax.jit(
-        lambda p, b: scenario_losses(
+        lambda p, b: tune_objective.scenario_losses(
             p, cfg, settings.objective, b.worlds, b.keys, b.maps, form="while"
         )
     )
@@ -917,7 +500,7 @@ def evaluate_objective(
             terms = fn(params, scen.take(pad))
             keep = len(idx)
             per.append(jax.tree_util.tree_map(lambda x, m=keep: np.asarray(x)[:m], terms))
-        cat = {k: np.concatenate([getattr(t, k) for t in per]) for k in TERM_NAMES}
+        cat = {k: np.concatenate([getattr(t, k) for t in per]) for k in tune_objective.TERM_NAMES}
         out[name] = {k: mean_std_ci(v) for k, v in cat.items()}
     return out
 
@@ -1028,13 +611,15 @@ def grad_memory(n_scenarios: int = 64, t_max: float = 20.0, scenario: str = "pil
     s = TuneSettings(scenario=scenario, n_scenarios=n_scenarios, batch=n_scenarios, t_max=t_max)
     cfg = tuning_config(s)
     params = make_params()
-    space = GainSpace(s.tuned)
+    space = tune_objective.GainSpace(s.tuned)
     scen = build_scenarios(params, cfg, scenario, n_scenarios, s.seed)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
     def loss(z):
         p = space.to_params(z, params)
-        return batch_objective(p, cfg, s.objective, scen.worlds, scen.keys, scen.maps).total
+        return tune_objective.batch_objective(
+            p, cfg, s.objective, scen.worlds, scen.keys, scen.maps
+        ).total
 
     z = space.from_params(params)
     fn = jax.jit(jax.value_and_grad(loss))
@@ -1059,7 +644,7 @@ def read_log(path: str | Path) -> list[dict]:
 
 
 def plot_logs(
-    logs: dict[str, list[dict]], path: str | Path, gains=DEFAULT_TUNED,
+    logs: dict[str, list[dict]], path: str | Path, gains=tune_objective.DEFAULT_TUNED,
     validations: dict[str, dict] | None = None,
 ) -> None:  # fmt: skip
     """Training curves (minibatch objective vs simulations used), the validation objective

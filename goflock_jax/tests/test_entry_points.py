@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import checks, cli, experiment, sim, tune
+from goflock_jax import checks, cli, experiment, sim, tune, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params
 from goflock_jax.types import Params, replace
@@ -142,13 +142,13 @@ def test_tuning_functions_check_their_gains():
 def test_gain_space_accepts_zero_gains(zero):
     """φn = 0 and φo = 0 are allowed: they map to the smallest gain exp(z) reaches, the other
     gains round trip."""
-    space = tune.GainSpace(tune.TUNABLE)
+    space = tune_objective.GainSpace(tune_objective.TUNABLE)
     params = make_params(**{zero: 0.0})
     z = np.asarray(space.from_params(params))
     assert np.all(np.isfinite(z))
     back = space.to_params(jnp.asarray(z), params)
     assert 0 < float(getattr(back, zero)) <= math.exp(-12) * 1.001
-    for name in tune.TUNABLE:
+    for name in tune_objective.TUNABLE:
         if name != zero:
             want = float(getattr(params, name))
             assert float(getattr(back, name)) == pytest.approx(want, rel=1e-5), name

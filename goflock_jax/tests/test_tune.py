@@ -1,8 +1,8 @@
 """Tuning: reparametrisation, autodiff vs finite differences, Adam and ES on a tiny case, CLI.
 
 One tiny world (a wall, 3 drones, 1 m cells) and one Config serve every test, so the gradient
-and the population objective compile once each (`tune.objective_and_grad` and
-`tune.population_objective` are module-level jits keyed on the static arguments).
+and the population objective compile once each (`tune_objective.objective_and_grad` and
+`tune_objective.population_objective` are module-level jits keyed on the static arguments).
 """
 
 import dataclasses
@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import cli, tune
+from goflock_jax import cli, tune, tune_estimators, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, load_params, make_params, validate_params
+from goflock_jax.types import Trajectory
 
 # One perception period (perception_hz = 1 over a 1 s horizon): the Percept is computed once
 # from the start positions, so it does not depend on the gains and the stop-gradient policy
@@ -29,8 +30,8 @@ CFG = Config(
     grid_cell=1.0, grid_shape=(24, 16, 6), path_steps=16, n_neighbours=2, perception_hz=1.0,
     t_max=1.0, collision_response="pass", smooth_temperature=0.25, max_accel=1000.0,
 )  # fmt: skip
-OBJ = tune.Objective(obstacle_margin=1.5, agent_margin=1.5)
-SPACE = tune.GainSpace(tune.TUNABLE)
+OBJ = tune_objective.Objective(obstacle_margin=1.5, agent_margin=1.5)
+SPACE = tune_objective.GainSpace(tune_objective.TUNABLE)
 BASE = make_params(phi_max=3.0)
 
 
@@ -47,16 +48,16 @@ def wall_world():
 def scenarios():
     worlds = world_lib.stack_worlds([wall_world()])
     keys = jax.random.PRNGKey(0)[None]
-    return tune.ScenarioSet(worlds, keys, tune.precompute_maps(BASE, CFG, worlds, keys))
+    return tune_objective.ScenarioSet(worlds, keys, tune.precompute_maps(BASE, CFG, worlds, keys))
 
 
 def value_and_grad(z, batch):
-    (value, terms), grad = tune.objective_and_grad(z, BASE, batch, CFG, OBJ, SPACE)
+    (value, terms), grad = tune_objective.objective_and_grad(z, BASE, batch, CFG, OBJ, SPACE)
     return float(value), np.asarray(grad), terms
 
 
 def test_reparametrisation_maps_into_valid_ranges():
-    space = tune.GainSpace(tune.TUNABLE)
+    space = tune_objective.GainSpace(tune_objective.TUNABLE)
     rng = np.random.default_rng(0)
     for z in [*rng.normal(0, 5, (20, 7)), np.full(7, 50.0), np.full(7, -50.0)]:
         p = space.to_params(jnp.asarray(z, jnp.float32), make_params())
@@ -65,10 +66,10 @@ def test_reparametrisation_maps_into_valid_ranges():
         assert float(p.delta) == make_params().delta  # never tuned
     z0 = space.from_params(BASE)
     back = space.to_params(z0, make_params())
-    for name in tune.TUNABLE:
+    for name in tune_objective.TUNABLE:
         assert float(getattr(back, name)) == pytest.approx(float(getattr(BASE, name)), rel=1e-5)
     with pytest.raises(ValueError, match="δ enters perception only"):
-        tune.GainSpace(("phi_n", "delta"))
+        tune_objective.GainSpace(("phi_n", "delta"))
 
 
 def test_gradient_matches_central_differences_for_every_gain(scenarios):
@@ -89,12 +90,15 @@ def test_gradient_matches_central_differences_for_every_gain(scenarios):
 def test_adam_decreases_the_smooth_objective(scenarios, estimator):
     settings = tune.TuneSettings(
         method="grad", n_scenarios=1, batch=1, steps=4, lr=0.1, temperature=0.25,
-        tuned=tune.TUNABLE, objective=OBJ, estimator=tune.Estimator(estimator, sigma=0.05),
+        tuned=tune_objective.TUNABLE, objective=OBJ,
+        estimator=tune_estimators.Estimator(estimator, sigma=0.05),
     )  # fmt: skip
     cfg = dataclasses.replace(CFG)
     result = tune.tune(settings, BASE, train=scenarios, progress=False, cfg=cfg)
     assert [r["step"] for r in result.log] == [0, 1, 2, 3]
-    per_step = 1 if estimator == "pathwise" else 2 * len(tune.TUNABLE) + 1  # forward batches
+    per_step = (
+        1 if estimator == "pathwise" else 2 * len(tune_objective.TUNABLE) + 1
+    )  # forward batches
     assert result.simulations == 4 * per_step
     validate_params(result.params)
     final, _, _ = value_and_grad(SPACE.from_params(result.params), scenarios)
@@ -105,7 +109,7 @@ def test_adam_decreases_the_smooth_objective(scenarios, estimator):
 def test_evolution_strategies_run_on_the_exact_form(scenarios, method, tmp_path):
     settings = tune.TuneSettings(
         method=method, n_scenarios=1, batch=1, steps=2, popsize=4, sigma=0.1, objective=OBJ,
-        tuned=tune.TUNABLE,
+        tuned=tune_objective.TUNABLE,
     )  # fmt: skip
     cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
     result = tune.tune(settings, BASE, train=scenarios, progress=False, cfg=cfg)
@@ -115,7 +119,7 @@ def test_evolution_strategies_run_on_the_exact_form(scenarios, method, tmp_path)
     out = tune.save_result(result, tmp_path / "gains.json")
     loaded = load_params(out)  # readable by goflock run --params
     assert all(np.isclose(float(getattr(loaded, k)), float(getattr(result.params, k)))
-               for k in tune.TUNABLE)  # fmt: skip
+               for k in tune_objective.TUNABLE)  # fmt: skip
     data = json.loads(out.read_text())
     assert data["method"] == method and data["simulations"] == result.simulations
     assert set(data["params"]) == set(dataclasses.asdict(BASE))
@@ -136,13 +140,15 @@ def test_smoothed_estimator_is_exact_for_quadratics():
         return 0.5 * x @ a @ x + b @ x
 
     for directions in (1, 3):
-        u = np.asarray(tune.smoothing_directions(jax.random.PRNGKey(directions), n, directions))
+        u = np.asarray(
+            tune_estimators.smoothing_directions(jax.random.PRNGKey(directions), n, directions)
+        )
         assert u.shape == (directions * n, n)
         np.testing.assert_allclose(u[:n] @ u[:n].T, n * np.eye(n), atol=1e-4)  # orthogonal
         sigma = 0.3
         up = np.array([f(z + sigma * v) for v in u])
         down = np.array([f(z - sigma * v) for v in u])
-        est = np.asarray(tune.smoothed_from_losses(u, up, down, sigma))
+        est = np.asarray(tune_estimators.smoothed_from_losses(u, up, down, sigma))
         np.testing.assert_allclose(est, a @ z + b, rtol=1e-4, atol=1e-4)
 
 
@@ -151,16 +157,20 @@ def test_robust_pathwise_combinations_match_numpy():
 
     rng = np.random.default_rng(4)
     grads = rng.standard_cauchy(size=(16, 3)).astype(np.float32)  # heavy tails, as measured
-    trimmed = tune.combine_pathwise(jnp.asarray(grads), "trimmed", trim=0.125)
+    trimmed = tune_estimators.combine_pathwise(jnp.asarray(grads), "trimmed", trim=0.125)
     np.testing.assert_allclose(trimmed, stats.trim_mean(grads, 0.125, axis=0), rtol=1e-5)
     norms = np.linalg.norm(grads, axis=1)
     capped = grads * np.minimum(1.0, np.median(norms) / norms)[:, None]
-    clipped = tune.combine_pathwise(jnp.asarray(grads), "clipped")
+    clipped = tune_estimators.combine_pathwise(jnp.asarray(grads), "clipped")
     np.testing.assert_allclose(clipped, capped.mean(axis=0), rtol=1e-5)
     np.testing.assert_allclose(
-        tune.combine_pathwise(jnp.asarray(grads), "pathwise"), grads.mean(axis=0), rtol=1e-5
+        tune_estimators.combine_pathwise(jnp.asarray(grads), "pathwise"),
+        grads.mean(axis=0),
+        rtol=1e-5,
     )
-    mixed = np.asarray(tune.mix(jnp.asarray([1.0, 1.0, -1.0]), jnp.asarray([0.8, -1.0, -3.0])))
+    mixed = np.asarray(
+        tune_estimators.mix(jnp.asarray([1.0, 1.0, -1.0]), jnp.asarray([0.8, -1.0, -3.0]))
+    )
     np.testing.assert_allclose(mixed, [1.0, -1.0, -3.0])  # agrees; wrong sign; off by 3x
 
 
@@ -168,24 +178,29 @@ def test_collision_penalty_is_charged_once_per_scenario():
     world = wall_world()
     t, m = 4, 3
     pos = np.asarray(world.starts, np.float32)[None].repeat(t, 0)
-    traj = tune.Trajectory(
+    traj = Trajectory(
         pos=jnp.asarray(pos), vel=jnp.zeros((t, m, 3)), active=jnp.ones(t, bool),
         min_interagent=jnp.asarray([2.0, 0.2, 0.1, 2.0]), min_obstacle=jnp.full(t, 3.0),
         w1=jnp.zeros((t, m, 3)), planner_converged=jnp.asarray(True),
     )  # fmt: skip
     clear = dataclasses.replace(traj, min_interagent=jnp.full(t, 2.0))
-    hit, safe = tune.trajectory_loss(OBJ, world, traj), tune.trajectory_loss(OBJ, world, clear)
+    hit, safe = (
+        tune_objective.trajectory_loss(OBJ, world, traj),
+        tune_objective.trajectory_loss(OBJ, world, clear),
+    )
     assert float(hit.collision) == 1.0 and float(safe.collision) == 0.0
     assert float(hit.total - safe.total) == pytest.approx(OBJ.w_collision)
     obstacle = dataclasses.replace(clear, min_obstacle=jnp.asarray([3.0, 0.29, 3.0, 3.0]))
-    assert float(tune.trajectory_loss(OBJ, world, obstacle).collision) == 1.0
+    assert float(tune_objective.trajectory_loss(OBJ, world, obstacle).collision) == 1.0
 
 
 def test_truncated_rollout_equals_the_full_one_forward_and_when_untruncated(scenarios):
     z0 = SPACE.from_params(BASE)
-    full_terms, full = tune.per_scenario_grads(z0, BASE, scenarios, CFG, OBJ, SPACE)
+    full_terms, full = tune_estimators.per_scenario_grads(z0, BASE, scenarios, CFG, OBJ, SPACE)
     # CFG has one perception period: truncating to >= 1 s keeps every period's gradient
-    trunc_terms, trunc = tune.per_scenario_grads(z0, BASE, scenarios, CFG, OBJ, SPACE, 1.0)
+    trunc_terms, trunc = tune_estimators.per_scenario_grads(
+        z0, BASE, scenarios, CFG, OBJ, SPACE, 1.0
+    )
     np.testing.assert_array_equal(full_terms.total, trunc_terms.total)
     np.testing.assert_allclose(trunc, full, rtol=1e-5, atol=1e-7)
     _, grad, _ = value_and_grad(z0, scenarios)  # checked against central differences above
@@ -195,7 +210,7 @@ def test_truncated_rollout_equals_the_full_one_forward_and_when_untruncated(scen
 def test_tuning_keeps_the_best_validated_gains(scenarios):
     settings = tune.TuneSettings(
         method="cmaes", n_scenarios=1, batch=1, steps=3, popsize=4, sigma=0.5, objective=OBJ,
-        tuned=tune.TUNABLE, val_every=1,
+        tuned=tune_objective.TUNABLE, val_every=1,
     )  # fmt: skip
     cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
     result = tune.tune(settings, BASE, train=scenarios, val=scenarios, progress=False, cfg=cfg)
@@ -204,7 +219,7 @@ def test_tuning_keeps_the_best_validated_gains(scenarios):
     best = min(range(len(curve)), key=lambda k: curve[k]["total"])
     assert result.best_step == curve[best]["step"]
     # the returned gains reproduce the best validated figure (reference: a fresh evaluation)
-    terms = tune.batch_objective(
+    terms = tune_objective.batch_objective(
         result.params, cfg, OBJ, scenarios.worlds, scenarios.keys, scenarios.maps, "while"
     )
     assert float(terms.total) == pytest.approx(curve[best]["total"], rel=1e-6)
@@ -216,7 +231,7 @@ def test_tuning_keeps_the_best_validated_gains(scenarios):
 def test_population_objective_is_one_batched_call(scenarios):
     zs = jnp.stack([SPACE.from_params(BASE)] * 5)
     cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
-    terms = tune.population_objective(zs, BASE, scenarios, cfg, OBJ, SPACE)
+    terms = tune_objective.population_objective(zs, BASE, scenarios, cfg, OBJ, SPACE)
     assert terms.total.shape == (5,)
     assert np.allclose(terms.total, terms.total[0])
 
