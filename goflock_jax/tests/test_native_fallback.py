@@ -201,7 +201,8 @@ def test_study_records_the_kernels_that_ran(tmp_path, world_file):
     from goflock_jax import cli
 
     out = tmp_path / "study"
-    args = ["run", "--world", str(world_file), "--runs", "1", "--out", str(out), "--set",
-            "t_max=0.5", "--set", "grid_cell=1.0", "--set", "kernels=xla", "--quiet"]  # fmt: skip
-    assert cli.main(args) == 0
-    assert json.loads((out / "study.json").read_text())["config"]["kernels"] == "xla"
+    args = ["run", "--world", str(world_file), "--runs", "1", "--out", str(out), "--quiet",
+            "--set", "t_max=0.5", "--set", "grid_cell=1.0", "--set", "n_neighbours=2"]  # fmt: skip
+    assert cli.main(args) == 0  # kernels = "auto"
+    recorded = json.loads((out / "study.json").read_text())["config"]["kernels"]
+    assert recorded == ("native" if native.available() else "xla")
