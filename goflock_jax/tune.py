@@ -37,7 +37,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from goflock_jax import geometry, scenarios, tune_estimators, tune_objective
+from goflock_jax import geometry, native, scenarios, tune_estimators, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_params
 from goflock_jax.extras import require
@@ -156,8 +156,8 @@ def validate_settings(s: TuneSettings) -> TuneSettings:
 
 def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
     """The Config of tuning rollouts: scenario grid, horizon, no stop on collision (pass unless
-    contact is set), and the
-    smooth temperature for the gradient method (exact form for ES, or when exact=True)."""
+    contact is set), the smooth temperature for the gradient method (exact form for ES, or
+    when exact=True), and the kernels resolved once (``native.resolve``)."""
     over = dict(s.config)
     cell = over.get("grid_cell", Config.grid_cell)
     if "grid_shape" not in over:
@@ -175,8 +175,8 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
         t_max=float(s.t_max), collision_response=over.get("collision_response", "pass"),
         smooth_temperature=0.0 if exact else float(s.temperature),
     )  # fmt: skip
-    cfg = dataclasses.replace(Config(), **over)
-    return validate_config(cfg)
+    cfg = validate_config(dataclasses.replace(Config(), **over))
+    return dataclasses.replace(cfg, kernels=native.resolve(cfg.kernels))
 
 
 def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[World, jax.Array]:
