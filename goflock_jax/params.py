@@ -100,7 +100,8 @@ class Config:
                         (the earlier jittered hexagonal lattice)
     kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
                         auto (native where they load on the CPU backend, else xla); the same
-                        numbers either way, resolved once per study or rollout (native.resolve)
+                        numbers either way; a study or tuning run resolves it once
+                        (native.resolve, recorded in study.json)
     """
 
     n_neighbours: int = 3
