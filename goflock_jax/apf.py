@@ -217,7 +217,8 @@ def soft_neighbour_weights(pos: jax.Array, i: jax.Array, k: int, temperature: fl
 
 @pytree_dataclass
 class AgentView:
-    """What agent i knows when it computes its command (one agent; `flock_velocities` vmaps).
+    """What agent i knows when it computes its command (one agent; vmapped by
+    `registry.flock_velocities`).
 
     i           int32[]     the agent's index
     pos         f32[M,3]    believed positions of the whole flock (poses are communicated)

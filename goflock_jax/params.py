@@ -88,7 +88,7 @@ class Config:
     baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
                         direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
                         eq. 5 dropped with w3/w4, and every baseline flight collides)
-    readings of choices the paper leaves open (see apf.py and world.py):
+    readings of choices the paper leaves open (see apf.py and scenarios.py):
     eq5_gate            eq. 5 is on while |p_{i-w2}| < σs (obstacle, the text) | while
                         min(|p_{w4-w3}|, |p_{i-w2}|) < σs (either)
     eq5_sides           eq. 5 removes the whole component along p̂(w4-w3) (both, the
