@@ -8,7 +8,9 @@ import sys
 
 import pytest
 
-PACKAGE = pathlib.Path(__file__).resolve().parents[1]
+import goflock_jax
+
+PACKAGE = pathlib.Path(goflock_jax.__file__).resolve().parent  # wherever the tests live
 
 
 def _module_name(path: pathlib.Path) -> str:
