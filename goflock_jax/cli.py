@@ -232,6 +232,7 @@ def replay_main(args) -> int:
 
 def study_from_args(args):
     """Build the Study from parsed arguments; every check runs before anything compiles."""
+    from goflock_jax import geometry, scenarios
     from goflock_jax import world as world_lib
     from goflock_jax.experiment import Study
 
@@ -247,14 +248,13 @@ def study_from_args(args):
             cfg_over[name] = getattr(args, name)
     scenario = None if args.world else (args.scenario or "pillars")
     if scenario is not None and "grid_shape" not in cfg_over:
-        if scenario not in world_lib.SCENARIOS:
-            raise ValueError(f"--scenario {scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}")
-        cfg_over["grid_shape"] = world_lib.SCENARIO_GRID[scenario]
+        if scenario not in scenarios.SCENARIOS:
+            raise ValueError(f"--scenario {scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}")
+        cfg_over["grid_shape"] = scenarios.SCENARIO_GRID[scenario]
     if args.world and "grid_shape" not in cfg_over:
         cell = cfg_over.get("grid_cell", Config.grid_cell)
         shapes = [
-            world_lib.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell)
-            for f in args.world
+            geometry.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell) for f in args.world
         ]
         cfg_over["grid_shape"] = tuple(max(s[i] for s in shapes) for i in range(3))
     cfg = dataclasses.replace(Config(), **cfg_over)
@@ -273,11 +273,11 @@ def study_from_args(args):
 
 
 def _add_tune_parser(sub) -> None:
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import tune, tune_estimators
 
-    d = tune_lib.TuneSettings()
+    d = tune.TuneSettings()
     t = sub.add_parser("tune", help="tune the gains (gradient or evolution strategy)")
-    t.add_argument("--method", default="grad", help=f"one of {list(tune_lib.METHODS)}")
+    t.add_argument("--method", default="grad", help=f"one of {list(tune.METHODS)}")
     t.add_argument("--scenario", default=d.scenario, help="wall | pillar | pillars | forest")
     t.add_argument("--scenarios", type=int, default=d.n_scenarios, help="training scenarios")
     t.add_argument("--batch", type=int, default=d.batch, help="scenarios per step/generation")
@@ -300,7 +300,7 @@ def _add_tune_parser(sub) -> None:
     t.add_argument(
         "--estimator",
         default=e.name,
-        help=f"grad: gradient estimator, one of {list(tune_lib.ESTIMATORS)}",
+        help=f"grad: gradient estimator, one of {list(tune_estimators.ESTIMATORS)}",
     )
     t.add_argument(
         "--smooth-sigma",
@@ -333,16 +333,16 @@ def _add_tune_parser(sub) -> None:
 def tune_from_args(args):
     """(TuneSettings, initial Params, out path, holdout seed) from parsed arguments; every
     check runs here, before anything compiles."""
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import scenarios, tune, tune_estimators
 
-    if args.method not in tune_lib.METHODS:
-        raise ValueError(f"--method {args.method!r}; allowed: {list(tune_lib.METHODS)}")
-    if args.scenario not in tune_lib.world_lib.SCENARIOS:
-        allowed = sorted(tune_lib.world_lib.SCENARIOS)
+    if args.method not in tune.METHODS:
+        raise ValueError(f"--method {args.method!r}; allowed: {list(tune.METHODS)}")
+    if args.scenario not in scenarios.SCENARIOS:
+        allowed = sorted(scenarios.SCENARIOS)
         raise ValueError(f"--scenario {args.scenario!r}; allowed: {allowed}")
     steps = args.steps if args.steps is not None else args.generations
     if steps is None:
-        steps = tune_lib.TuneSettings.steps
+        steps = tune.TuneSettings.steps
     param_over, cfg_over = _split_settings(_parse_set(args.set))
     for name in ("grid_shape", "t_max", "smooth_temperature"):
         if name in cfg_over:
@@ -350,18 +350,18 @@ def tune_from_args(args):
     base = params_to_dict(load_params(args.params)) if args.params else {}
     initial = make_params(**{**base, **param_over})
     tuned = tuple(n.strip() for n in args.tune.split(",") if n.strip())
-    settings = tune_lib.TuneSettings(
+    settings = tune.TuneSettings(
         method=args.method, scenario=args.scenario, n_scenarios=args.scenarios,
         batch=args.batch, steps=steps, seed=args.seed, t_max=args.horizon,
         temperature=args.temperature, lr=args.lr, clip=args.clip, popsize=args.popsize,
         sigma=args.sigma, tuned=tuned, n_agents=args.agents,
-        estimator=tune_lib.Estimator(
+        estimator=tune_estimators.Estimator(
             name=args.estimator, sigma=args.smooth_sigma, directions=args.directions
         ),
         n_val=args.validation, val_seed=args.validation_seed, val_every=args.validate_every,
         config=tuple(sorted(cfg_over.items())),
     )  # fmt: skip
-    tune_lib.validate_settings(settings)
+    tune.validate_settings(settings)
     if "beta" in tuned and not 0 < float(initial.beta) < float(initial.tau):
         raise ValueError(f"--tune beta: the initial beta = {float(initial.beta)} must be > 0")
     agents = args.agents or _default_agents(args.scenario)
@@ -388,13 +388,13 @@ def tune_from_args(args):
 def _default_agents(scenario: str) -> int:
     import inspect
 
-    from goflock_jax import world as world_lib
+    from goflock_jax import scenarios
 
-    return inspect.signature(world_lib.SCENARIOS[scenario]).parameters["n_agents"].default
+    return inspect.signature(scenarios.SCENARIOS[scenario]).parameters["n_agents"].default
 
 
 def tune_main(args) -> int:
-    from goflock_jax import tune as tune_lib
+    from goflock_jax import tune
 
     try:
         settings, initial, out, holdout_seed = tune_from_args(args)
@@ -402,12 +402,10 @@ def tune_main(args) -> int:
         print(f"goflock: error: {err}", file=sys.stderr)
         return 2
     out.parent.mkdir(parents=True, exist_ok=True)  # the log is written after every step
-    result = tune_lib.tune(
-        settings, initial, progress=not args.quiet, log_path=tune_lib.log_path_for(out)
-    )
+    result = tune.tune(settings, initial, progress=not args.quiet, log_path=tune.log_path_for(out))
     extra = {}
     if args.holdout:
-        held = tune_lib.evaluate_objective(
+        held = tune.evaluate_objective(
             {"initial": initial, "tuned": result.params}, settings, holdout_seed, args.holdout
         )
         extra["holdout"] = {"seed": holdout_seed, "runs": args.holdout, "objective": held}
@@ -415,7 +413,7 @@ def tune_main(args) -> int:
             lo, hi = terms["total"]["ci95"]
             mean = terms["total"]["mean"]
             print(f"held-out objective, {name:<8} {mean:.4f} [{lo:.4f}, {hi:.4f}]")
-    tune_lib.save_result(result, out, extra)
+    tune.save_result(result, out, extra)
     gains = ", ".join(f"{k}={v:.3g}" for k, v in params_to_dict(result.params).items())
     how = (
         f"{settings.method}, estimator {settings.estimator.name}"
@@ -431,7 +429,7 @@ def tune_main(args) -> int:
     print(f"tuned ({how}): {gains}")
     print(
         f"{result.wall_time_s:.1f} s, {result.simulations} simulations; wrote {out} and "
-        f"{tune_lib.log_path_for(out)}"
+        f"{tune.log_path_for(out)}"
     )
     return 0
 

@@ -13,11 +13,15 @@ Memory per drone: 4 bytes per voxel for the map, e.g. the default planner grid
 112 x 64 x 12 = 86 016 voxels = 336 KiB (at 0.5 m: 56 m x 32 m x 6 m); 200 x 200 x 60 at 0.1 m
 = 9.2 MiB. ``integrate_depth`` needs two transient int32 count arrays of the same size.
 
-Update (OctoMap's rule, each voxel updated at most once per image): a voxel containing at least
-one valid endpoint gets ``+l_hit``; otherwise a voxel containing at least one free-space sample
-gets ``l_miss`` (negative); the result is clamped to ``[l_min, l_max]``. Free space is carved by
-sampling each valid ray from the camera at steps of ``step`` (<= half a cell by default) up to
-``free_margin`` (default one cell) before its endpoint.
+``integrate_depth``'s update (OctoMap's rule, each voxel updated at most once per image): a
+voxel containing at least one valid endpoint gets ``+l_hit``; otherwise a voxel containing at
+least one free-space sample gets ``l_miss`` (negative); the result is clamped to
+``[l_min, l_max]``. Free space is carved by sampling each valid ray from the camera at steps of
+``step`` (<= half a cell by default) up to ``free_margin`` (default one cell) before its
+endpoint. The simulator's depth perception does not run this ray sampling: it marks hits the
+same way but carves free space projectively (``depth_perception.integrate_projective``: a voxel
+whose centre projects onto a valid pixel more than a cell in front of its depth gets the miss);
+``integrate_depth`` is the ray-marching form, kept for tests and ``bench/raycast.py``.
 
 Invalid pixels (+inf: nothing in range, closer than ``near``, dropout) carve NOTHING and add no
 hit, so they never produce occupied voxels and never erase obstacles (a pixel closer than
@@ -301,7 +305,7 @@ def _first_argmin(x):
     return i * rows.shape[1] + jnp.argmin(rows[i])
 
 
-def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None):
+def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None, kernels="auto"):
     """Flat indices (v_first, v_any) of the occupied voxel nearest q[0] and of the one nearest
     any row of q f32[n,3] (ties: the lowest flat index; meaningless when nothing is occupied).
 
@@ -313,7 +317,7 @@ def _nearest_voxels(occ, origin, cell, q, surface: bool, max_columns: int | None
     over the occupied voxels only (``goflock_jax.native``; the same indices, tested).
     """
     gx, gy, gz = _axis_terms(q, origin, cell, occ.shape, surface)
-    if native.available():  # the same sums over the occupied voxels only, in C++
+    if native.use_native(kernels):  # the same sums over the occupied voxels only, in C++
         return native.nearest_voxels(occ, gx, gy, gz)
     nx, ny, nz = occ.shape
 
@@ -366,14 +370,15 @@ def _nearest_point(occ, origin, cell, p, v, surface: bool) -> Nearest:
 
 
 def nearest_occupied(
-    occ, origin, cell: float, p, surface: bool = True, max_columns: int | None = None
-) -> Nearest:
+    occ, origin, cell: float, p, surface: bool = True, max_columns: int | None = None,
+    kernels: str = "auto",
+) -> Nearest:  # fmt: skip
     """Occupied point nearest ``p`` f32[3] and its distance (see module docstring).
-    ``max_columns``: see :func:`nearest_and_segment`."""
+    ``max_columns``, ``kernels``: see :func:`nearest_and_segment`."""
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
     p = jnp.asarray(p, jnp.float32)
-    v, _ = _nearest_voxels(occ, origin, cell, p[None], surface, max_columns)
+    v, _ = _nearest_voxels(occ, origin, cell, p[None], surface, max_columns, kernels)
     return _nearest_point(occ, origin, cell, p, v, surface)
 
 
@@ -385,7 +390,7 @@ def _project_on_segment(x, a, b):
 
 def segment_nearest_occupied(
     occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
-    max_columns: int | None = None,
+    max_columns: int | None = None, kernels: str = "auto",
 ) -> SegmentNearest:  # fmt: skip
     """Occupied point w3 nearest the segment a→b, the point w4 of the segment nearest w3, and
     their distance.
@@ -395,21 +400,22 @@ def segment_nearest_occupied(
     the segment and (``surface=True``) w3 is re-clamped to the chosen cube once more. ``dist``
     is therefore never above the sampled distance and exceeds the exact one by at most half the
     sample spacing. ``surface=False``: voxels are their centres (chosen on the samples, then
-    projected exactly). ``max_columns``: see :func:`nearest_and_segment`.
+    projected exactly). ``max_columns``, ``kernels``: see :func:`nearest_and_segment`.
     """
-    return nearest_and_segment(occ, origin, cell, a, b, n_samples, surface, max_columns)[1]
+    return nearest_and_segment(occ, origin, cell, a, b, n_samples, surface, max_columns, kernels)[1]
 
 
 def nearest_and_segment(
     occ, origin, cell: float, a, b, n_samples: int = 32, surface: bool = True,
-    max_columns: int | None = None,
+    max_columns: int | None = None, kernels: str = "auto",
 ) -> tuple[Nearest, SegmentNearest]:  # fmt: skip
     """``(nearest_occupied(occ, origin, cell, a), segment_nearest_occupied(..., a, b, ...))`` in
     one pass over the map (the segment's first sample is ``a``).
 
     ``max_columns`` (static int or None): search only the (x, y) columns holding an occupied
     voxel when there are at most that many (the same result, cheaper on sparse maps), else the
-    whole window.
+    whole window. ``kernels``: "native" (the C++ nearest-voxel search), "xla" or "auto"
+    (``native.resolve``); the same answer either way.
     """
     occ = jnp.asarray(occ, bool)
     origin = jnp.asarray(origin, jnp.float32)
@@ -417,7 +423,7 @@ def nearest_and_segment(
     b = jnp.asarray(b, jnp.float32)
     s = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32) if n_samples > 1 else jnp.zeros(1)
     q = a + s[:, None] * (b - a)  # [n,3]
-    v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns)
+    v_a, v = _nearest_voxels(occ, origin, cell, q, surface, max_columns, kernels)
     any_occ = any_true(occ)
     lo_v = _voxel_lo(v, occ.shape, origin, cell)
     hi_v = lo_v + cell

@@ -26,6 +26,7 @@ CONTROLLERS = (
 PERCEPTIONS = ("known", "depth")
 DYNAMICS = ("point", "quadrotor", "mjx")
 COLLISION_RESPONSES = ("stop", "pass", "contact")
+KERNELS = ("auto", "native", "xla")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,16 +88,20 @@ class Config:
     baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
                         direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
                         eq. 5 dropped with w3/w4, and every baseline flight collides)
-    readings of choices the paper leaves open (see apf.py and world.py):
+    readings of choices the paper leaves open (see apf.py and scenarios.py):
     eq5_gate            eq. 5 is on while |p_{i-w2}| < σs (obstacle, the text) | while
                         min(|p_{w4-w3}|, |p_{i-w2}|) < σs (either)
     eq5_sides           eq. 5 removes the whole component along p̂(w4-w3) (both, the
                         equation) | only the part pointing toward the obstacle (obstacle-ward)
     eq1_scaling         eq. 1's scaling to φmax: norm clamp (norm) | per-axis clip (axis)
     start_formation     generated scenarios' start: planar 3x3-style lattice (planar) | a 3D
-                        body-centred-cubic cluster (cluster3d), see world.start_cluster
-    pillars_layout      Experiment 2's field: random (Poisson-disk, world.pillars) | lattice
+                        body-centred-cubic cluster (cluster3d), see scenarios.start_cluster
+    pillars_layout      Experiment 2's field: random (Poisson-disk, scenarios.pillars) | lattice
                         (the earlier jittered hexagonal lattice)
+    kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
+                        auto (native where they load on the CPU backend, else xla); the same
+                        numbers either way; a study or tuning run resolves it once
+                        (native.resolve, recorded in study.json)
     """
 
     n_neighbours: int = 3
@@ -143,6 +148,7 @@ class Config:
     eq1_scaling: str = "norm"
     start_formation: str = "planar"
     pillars_layout: str = "random"
+    kernels: str = "auto"
 
     @property
     def dt(self) -> float:
@@ -253,6 +259,7 @@ SCENARIO_LOOPS = ("auto", "vmap", "map")
 _CONFIG_CHOICES = {
     "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,
     "scenario_loop": SCENARIO_LOOPS, "collision_response": COLLISION_RESPONSES,
+    "kernels": KERNELS,
 }  # fmt: skip
 
 READING_CHOICES = {

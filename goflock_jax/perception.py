@@ -6,8 +6,8 @@ inflated by δ, and the wavefront distance field from the goal is computed once 
 picks w1 as the farthest path point in line of sight, and takes w2/w3/w4 from the exact
 geometry.
 
-Gradient policy (DESIGN.md): every Percept is piecewise constant in position, so it is wrapped
-in ``stop_gradient``; gains influence the rollout through APF and dynamics only.
+Gradient policy (docs/architecture.md): every Percept is piecewise constant in position, so it is
+wrapped in ``stop_gradient``; gains influence the rollout through APF and dynamics only.
 """
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import grid_astar
-from goflock_jax import world as world_lib
+from goflock_jax import geometry, grid_astar
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, World, pytree_dataclass
 
@@ -38,7 +37,7 @@ class KnownMap:
     converged: jax.Array
 
 
-# Rasterise through a per-cell candidate index of the primitives (`world.geometry_index`: the
+# Rasterise through a per-cell candidate index of the primitives (`geometry.geometry_index`: the
 # same occupancy, a few primitives per cell instead of all); False evaluates every padded
 # primitive at every cell (the reference the tests compare to). The index is not kept in the
 # KnownMap: the rollout's loops would carry (and under vmap select) it every period.
@@ -47,7 +46,7 @@ INDEXED_GEOMETRY = True
 
 def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     """Rasterise the world over its bounds, inflate by δ, plan from the goal once."""
-    origin = world_lib.known_grid_origin(world)
+    origin = geometry.known_grid_origin(world)
     # Conservative rasterisation: a cell is occupied when any point of it lies within δ of an
     # obstacle (centre distance < δ + half the cell diagonal), as a voxel that a surface touches
     # would be after inflation by δ. Every point of a free cell then keeps at least δ clearance.
@@ -55,20 +54,14 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     inflate = jax.lax.stop_gradient(params.delta) + half_diagonal
     index = None
     if INDEXED_GEOMETRY:
-        shape = world_lib.index_shape(cfg.grid_shape, cfg.grid_cell)
-        index = world_lib.geometry_index(world, origin, shape)
-    occupied = world_lib.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
+        shape = geometry.index_shape(cfg.grid_shape, cfg.grid_cell)
+        index = geometry.geometry_index(world, origin, shape)
+    occupied = geometry.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
     seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
-    result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds)
+    result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds, cfg.kernels)
     return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
-
-
-def los_samples(cfg: Config) -> int:
-    """Line-of-sight samples: two per cell along the grid's longest diagonal."""
-    x, y, z = cfg.grid_shape
-    return int(2 * (x * x + y * y + z * z) ** 0.5) + 2
 
 
 def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) -> Percept:
@@ -77,13 +70,15 @@ def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) ->
     agent_cell = grid_astar.world_to_cell(p_i, known.origin, cell)
     goal_cell = grid_astar.world_to_cell(world.goal, known.origin, cell)
     plan = grid_astar.select_w1(
-        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps, los_samples(cfg)
-    )
+        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps,
+        grid_astar.los_samples(cfg.grid_shape),
+        kernels=cfg.kernels,
+    )  # fmt: skip
     w1 = jnp.where(
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)
     )
-    w2, _ = world_lib.nearest_obstacle_point(world, p_i)
-    w3, w4, _ = world_lib.segment_obstacle_closest(world, p_i, w1, cfg.segment_samples)
+    w2, _ = geometry.nearest_obstacle_point(world, p_i)
+    w3, w4, _ = geometry.segment_obstacle_closest(world, p_i, w1, cfg.segment_samples)
     percept = Percept(w1=w1, w2=w2, w3=w3, w4=w4, goal_visible=plan.goal_visible)
     return jax.lax.stop_gradient(percept)
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from goflock_jax import apf, experiment, extras, grid_astar, metrics, parallel, perception, sim
+from goflock_jax import experiment, extras, grid_astar, metrics, parallel, perception, registry, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config, validate_params
 from goflock_jax.raycast_depth import Camera
@@ -239,7 +239,7 @@ def _descent(cfg: Config, dist, origin, p, shape):
         grid_astar.nearest_cell(grid_astar.world_to_cell(p, origin, cfg.grid_cell)),
         0, jnp.asarray(shape, jnp.int32) - 1,
     )  # fmt: skip
-    cells = grid_astar.descend_path(dist, start, cfg.path_steps)
+    cells = grid_astar.descend_path(dist, start, cfg.path_steps, cfg.kernels)
     return grid_astar.cell_to_world(cells, origin, cfg.grid_cell)
 
 
@@ -266,7 +266,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
 
     def command(t, p, v):
         k_pos, _ = jax.random.split(jax.random.fold_in(period_key, t))
-        return apf.flock_velocities(
+        return registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, sim._believed(cfg, p, k_pos), v,
             percepts, world.goal, cfg=cfg,
         )  # fmt: skip
@@ -275,7 +275,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
     v_cmd = jax.vmap(command)(ticks, pos_before, vel_before)
     extras = {"percept": percepts, "v_cmd": v_cmd}
     if cfg.perception == "depth":
-        from goflock_jax import depth_perception as dp
+        from goflock_jax import depth_perception
         from goflock_jax import raycast_depth as rd
 
         m = believed.shape[0]
@@ -283,7 +283,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
 
         def image(i):
             rotation = rd.yaw_pitch_rotation(pstate.yaw[i]) if rot is None else rot[i]
-            depth = dp.render(
+            depth = depth_perception.render(
                 cfg, world, believed[i], rotation, believed, jnp.arange(m) != i, keys[i],
                 level=rot is None,
             )  # fmt: skip
@@ -382,7 +382,7 @@ def write_recording(flight: Flight, path: str | Path) -> Detail:
         raise ValueError(f"--rerun {path}: the recording must end in .rrd")
     require_viz("rerun")
     det = detail(flight)
-    rerun_log.record(flight, det, path)
+    rerun_log.record(flight, det, time_series(flight), path)
     return det
 
 

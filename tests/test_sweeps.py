@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from goflock_jax import cli, metrics
+from goflock_jax import cli, geometry, metrics, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, params_to_dict
 from goflock_jax.studies import report
@@ -83,7 +83,7 @@ def test_each_sweep_file_defines_the_studies_the_python_sweeps_did(name):
         assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed, s.world_files) == (
             scenario, ctrls, agents, runs, seed, ())  # fmt: skip
         assert s.chunk == 16
-        want_cfg = {**defaults_cfg, **cfg, "grid_shape": world_lib.SCENARIO_GRID[scenario]}
+        want_cfg = {**defaults_cfg, **cfg, "grid_shape": scenarios.SCENARIO_GRID[scenario]}
         assert dataclasses.asdict(s.cfg) == want_cfg, key
         assert params_to_dict(s.params) == pytest.approx({**defaults_params, **params}), key
 
@@ -151,7 +151,7 @@ def test_a_sweep_file_with_worlds(tmp_path, world_file):
     )
     study = load_sweep(_write(tmp_path, text)).cells["a"].study
     assert study.scenario is None and study.world_files == (str(world_file),)
-    assert study.cfg.grid_shape == world_lib.grid_shape_for_bounds(
+    assert study.cfg.grid_shape == geometry.grid_shape_for_bounds(
         world_lib.load_world(world_file).bounds, study.cfg.grid_cell
     )
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import jax
 
+from goflock_jax import geometry, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta
 from goflock_jax.cli import _parse_set, _split_settings
@@ -51,7 +52,7 @@ TOP_KEYS = {
 }
 CELL_KEYS = {
     "parts": (list, "names of [parts.NAME] merged in order before the cell's own keys"),
-    "scenario": (str, f"a generated scenario, one of {sorted(world_lib.SCENARIOS)}"),
+    "scenario": (str, f"a generated scenario, one of {sorted(scenarios.SCENARIOS)}"),
     "worlds": (list, "world files (JSON), paths relative to the sweep file"),
     "controllers": (list, f"controller names, of {list(CONTROLLERS)}"),
     "agents": (int, "drones per generated scenario (default: the scenario's)"),
@@ -134,9 +135,9 @@ def _build_cell(
     scenario, worlds = spec.get("scenario"), spec.get("worlds")
     if (scenario is None) == (worlds is None):
         raise ValueError(f"{where}: give exactly one of scenario = NAME or worlds = [FILE, ...]")
-    if scenario is not None and scenario not in world_lib.SCENARIOS:
+    if scenario is not None and scenario not in scenarios.SCENARIOS:
         raise ValueError(
-            f"{where}: scenario = {scenario!r}; allowed: {sorted(world_lib.SCENARIOS)}"
+            f"{where}: scenario = {scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}"
         )
     world_files = tuple(str((base / w).resolve()) for w in worlds or ())
     for f in world_files:
@@ -159,11 +160,11 @@ def _build_cell(
     param_over.update(user_params)
     cfg_over.update(user_cfg)
     if scenario is not None:
-        cfg_over.setdefault("grid_shape", world_lib.SCENARIO_GRID[scenario])
+        cfg_over.setdefault("grid_shape", scenarios.SCENARIO_GRID[scenario])
     else:
         cell_size = cfg_over.get("grid_cell", Config.grid_cell)
         shapes = [
-            world_lib.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell_size)
+            geometry.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell_size)
             for f in world_files
         ]
         cfg_over.setdefault("grid_shape", tuple(max(s[i] for s in shapes) for i in range(3)))
