@@ -272,7 +272,9 @@ def test_rollout_same_with_native_and_xla_kernels(perception):
 
     def fly(kernels):
         c = dataclasses.replace(cfg, kernels=kernels)
-        return jax.jit(lambda w, k: sim.rollout(DEPTH_PARAMS, c, w, k))(world, jax.random.PRNGKey(3))
+        return jax.jit(lambda w, k: sim.rollout(DEPTH_PARAMS, c, w, k))(
+            world, jax.random.PRNGKey(3)
+        )
 
     with_kernels = fly("native")
     without = fly("xla")
