@@ -242,6 +242,8 @@ class AgentView:
     goal        f32[3]      common goal g
     cfg         Config      static run configuration, for laws with constants (None in
                             hand-built views: such laws then use Config's defaults)
+    physics     Physics     traced physical model, for laws with physical constants (None in
+                            hand-built views: the defaults)
     """
 
     i: jax.Array
@@ -251,6 +253,7 @@ class AgentView:
     neighbours: jax.Array
     goal: jax.Array
     cfg: object = dataclasses.field(default=None, metadata=dict(static=True))
+    physics: object = None
 
     @property
     def own(self) -> Percept:
@@ -260,6 +263,13 @@ class AgentView:
 def view_config(view: AgentView) -> Config:
     """A view's Config (Config's defaults for hand-built views without one)."""
     return Config() if view.cfg is None else view.cfg
+
+
+def view_physics(view: AgentView):
+    """A view's Physics (the defaults for hand-built views without one)."""
+    from goflock_jax.physics import default_physics
+
+    return default_physics() if view.physics is None else view.physics
 
 
 def view_temperature(view: AgentView) -> float:
@@ -288,15 +298,15 @@ CONTROLLER_FUNCTIONS = {"goflock": goflock_law}
 
 def flock_velocities(
     params: Params, controller: str, n_neighbours: int, pos: jax.Array, vel: jax.Array,
-    percepts: Percept, goal: jax.Array, cfg=None,
+    percepts: Percept, goal: jax.Array, cfg=None, physics=None,
 ) -> jax.Array:  # fmt: skip
     """Velocity commands f32[M,3] for every agent from believed pos/vel f32[M,3]; cfg (static
-    Config) reaches the laws through ``AgentView.cfg``."""
+    Config) and physics (traced Physics) reach the laws through ``AgentView``."""
     law = CONTROLLER_FUNCTIONS[controller]
 
     def one(i):
         nbrs = nearest_neighbours(pos, i, n_neighbours)
-        return law(params, AgentView(i, pos, vel, percepts, nbrs, goal, cfg))
+        return law(params, AgentView(i, pos, vel, percepts, nbrs, goal, cfg, physics))
 
     return jax.vmap(one)(jnp.arange(pos.shape[0]))
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, validate_config, validate_params
+from goflock_jax.physics import Physics, physics_field_names, validate_physics
 from goflock_jax.types import Params, World
 
 
@@ -82,9 +83,25 @@ def check_keys(keys, batch: int) -> None:
         raise ValueError(f"keys has shape {np.shape(keys)}; expected {batch} keys (one per world)")
 
 
-def check_rollout(params: Params, cfg: Config, world: World, batched=False, batched_params=False):
+def check_physics(physics: Physics, cfg: Config, batch: int | None = None) -> None:
+    """Leaves of ``physics`` are scalars or, in a batch of ``batch`` scenarios, f32[batch];
+    `validate_physics` (with the rules across Physics and Config) when concrete."""
+    for name in physics_field_names():
+        shape = np.shape(getattr(physics, name))
+        if shape != () and (batch is None or shape != (batch,)):
+            allowed = "a scalar" + ("" if batch is None else f" or shape ({batch},)")
+            raise ValueError(f"Physics.{name} has shape {shape}; allowed: {allowed}")
+    if is_concrete(physics):
+        validate_physics(physics, cfg)
+
+
+def check_rollout(
+    params: Params, cfg: Config, world: World, batched=False, batched_params=False, physics=None
+):
     """Every check of a rollout entry point (see the module docstring)."""
     check_world(cfg, world, batched)
+    if physics is not None:
+        check_physics(physics, cfg, np.shape(world.starts)[0] if batched else None)
     if batched_params and is_concrete(params):
         lead = {np.shape(x)[:1] for x in jax.tree_util.tree_leaves(params)}
         if lead != {np.shape(world.starts)[:1]}:

@@ -26,19 +26,23 @@ from goflock_jax.params import (
     nested_config_value,
     params_to_dict,
 )
+from goflock_jax.physics import PHYSICS_DEFAULTS, make_physics
 from goflock_jax.types import PARAM_DEFAULTS
 
 DEFAULT_OUT = "results/run"
 
 
-def _split_settings(items: dict) -> tuple[dict, dict]:
-    """Sort FIELD → value pairs into Params and Config overrides; unknown names are errors."""
-    params, config, groups = {}, {}, {}
+def _split_settings(items: dict) -> tuple[dict, dict, dict]:
+    """Sort FIELD → value pairs into Params, Physics and Config overrides; unknown names are
+    errors."""
+    params, physics, config, groups = {}, {}, {}, {}
     cfg_fields = set(config_field_names())
     for name, value in items.items():
         head, dot, sub = name.partition(".")
         if name in PARAM_DEFAULTS:
             params[name] = value
+        elif name in PHYSICS_DEFAULTS:
+            physics[name] = value
         elif dot and head in cfg_fields:  # a field of a group of settings: camera.width
             groups.setdefault(head, {})[sub] = value
         elif name in cfg_fields and isinstance(value, dict):  # a TOML table [config.camera]
@@ -50,18 +54,18 @@ def _split_settings(items: dict) -> tuple[dict, dict]:
         else:
             raise ValueError(
                 f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; "
-                f"Config fields: {sorted(cfg_fields)}"
+                f"Physics fields: {list(PHYSICS_DEFAULTS)}; Config fields: {sorted(cfg_fields)}"
             )
     for name, overrides in groups.items():
         config[name] = nested_config_value(name, overrides)
-    return params, config
+    return params, physics, config
 
 
 def _read_toml(path: str) -> dict:
     data = tomllib.loads(Path(path).read_text())
     flat = {}
     for key, value in data.items():
-        if isinstance(value, dict) and key in ("params", "config"):
+        if isinstance(value, dict) and key in ("params", "physics", "config"):
             flat.update(value)
         else:
             flat[key] = value
@@ -183,7 +187,8 @@ def study_from_args(args):
 
     settings = _read_toml(args.config) if args.config else {}
     settings.update(_parse_set(args.set))
-    param_over, cfg_over = _split_settings(settings)
+    param_over, physics_over, cfg_over = _split_settings(settings)
+    physics = make_physics(**physics_over)
     base = params_to_dict(load_params(args.params)) if args.params else {}
     if args.speed is not None:
         param_over["phi_max"] = args.speed
@@ -214,7 +219,7 @@ def study_from_args(args):
         params=params, cfg=cfg, controllers=controllers, scenario=scenario,
         world_files=tuple(args.world or ()), n_agents=args.agents, runs=args.runs,
         seed=args.seed, chunk=min(args.chunk, args.runs * max(1, len(args.world or [1]))),
-        devices=args.devices,
+        devices=args.devices, physics=physics,
     )  # fmt: skip
 
 
@@ -289,7 +294,12 @@ def tune_from_args(args):
     steps = args.steps if args.steps is not None else args.generations
     if steps is None:
         steps = tune_lib.TuneSettings.steps
-    param_over, cfg_over = _split_settings(_parse_set(args.set))
+    param_over, physics_over, cfg_over = _split_settings(_parse_set(args.set))
+    if physics_over:  # tuning rollouts fly the default physical model
+        raise ValueError(
+            f"--set {sorted(physics_over)[0]}: goflock tune flies the default physical model "
+            "(Physics fields cannot be set for tuning)"
+        )
     for name in ("grid_shape", "t_max", "smooth_temperature"):
         if name in cfg_over:
             raise ValueError(f"--set {name}: set by tune itself (use --horizon/--temperature)")

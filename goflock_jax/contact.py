@@ -1,6 +1,6 @@
 """Contact with obstacles (``Config.collision_response = "contact"``, kinematic drone models).
 
-Each drone is a sphere of radius r = ``Config.drone_radius`` that cannot enter an obstacle: it
+Each drone is a sphere of radius r = ``Physics.drone_radius`` that cannot enter an obstacle: it
 stops at the surface and slides along it. One geometry pass per tick does the work, the pass that
 also gives the tick's ``min_obstacle``: `surface` evaluates, for every drone i and primitive k,
 the signed distance s_k(x_i) and the outward unit normal n_k (the gradient of s_k, from the

@@ -26,7 +26,7 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
       signal (e.g., goal visibility)"); the flag is communicated, so every agent knows every
       other agent's flag (``AgentView.percepts``).
     * stuck test (memoryless): agent i is stuck when it does not see g and its progress toward g
-      is slow, ``v_i · p̂(g - i) < Config.siphon_stuck_speed`` (0.5 m/s). An agent pressed
+      is slow, ``v_i · p̂(g - i) < Physics.siphon_stuck_speed`` (0.5 m/s). An agent pressed
       against an obstacle (the APF local minimum) has near-zero progress; once it is siphoned
       sideways its progress stays low, so the test needs no memory and does not chatter. At
       rest at t = 0 every blind agent counts as stuck for the ~0.2 s it needs to accelerate
@@ -39,7 +39,7 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
       neighbour of smallest h, the nearest one on ties — i.e. toward its nearest free neighbour
       when it has one ("the blue arrow pointing from the stuck agent to the nearest free
       agent"), else along the chain of stuck neighbours that leads to one.
-    * siphon: C_siphon = ``Config.siphon_gain`` · p̂(target - i), a constant-magnitude pull
+    * siphon: C_siphon = ``Physics.siphon_gain`` · p̂(target - i), a constant-magnitude pull
       added to the Baseline's sum before the φmax clamp. Free agents and stuck agents without a
       chain get no siphon.
     * gain: tuned as the paper did "for reasonable performance", on Experiment 1's wall (9
@@ -48,7 +48,7 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
       CS / AV: gain 1: 8/8, 0.74, 1.23 m/s; 2: 7/8, 0.79, 1.32;
       4: 6/8, 0.84, 1.39; 8: 4/8, 0.86, 1.44. A stronger siphon drags stuck agents into the
       wall corner (the paper's Fig. 4D failure), so we keep the largest gain whose tuning runs
-      all succeed: 1 m/s (``Config.siphon_gain`` default). Those tuning worlds are study seed
+      all succeed: 1 m/s (``Physics.siphon_gain`` default). Those tuning worlds are study seed
       0 (``sweeps.common.TUNING_SEED``); every reported sweep is evaluated on study seed 1
       (``EVALUATION_SEED``), whose worlds SeedSequence([1, run]) were not seen while tuning.
 
@@ -66,7 +66,7 @@ its projection direction, and every eqs. 1-5 law scales its command to φmax as
 ``olfati-saber``
     Olfati-Saber (2006), Algorithm 3: u_i = u^α + u^β + u^γ (an acceleration), see
     `olfati_saber_acceleration` for the terms and `OS` for the constants. Mapped to our
-    velocity-command interface as v_cmd = v_i + T u_i with T = ``Config.vel_time_constant``
+    velocity-command interface as v_cmd = v_i + T u_i with T = ``Physics.vel_time_constant``
     (the first-order velocity tracker then accelerates at u_i), clamped to φmax.
 """
 
@@ -233,8 +233,8 @@ def siphon_velocity(view: AgentView, gain: float, stuck_speed: float) -> jax.Arr
 
 def mcguire_law(params: Params, view: AgentView) -> jax.Array:
     """Baseline + C_siphon (our reconstruction of McGuire et al.; see the module docstring)."""
-    cfg = _cfg(view)
-    c = siphon_velocity(view, cfg.siphon_gain, cfg.siphon_stuck_speed)
+    physics = apf.view_physics(view)
+    c = siphon_velocity(view, physics.siphon_gain, physics.siphon_stuck_speed)
     return _scaled(params, view, baseline_sum(params, view) + c)
 
 
@@ -374,7 +374,7 @@ def olfati_saber_acceleration(params: Params, view: AgentView) -> jax.Array:
 
 def olfati_saber_law(params: Params, view: AgentView) -> jax.Array:
     """Olfati-Saber Algorithm 3 as a velocity command v_i + T u_i, clamped to φmax."""
-    t = _cfg(view).vel_time_constant
+    t = apf.view_physics(view).vel_time_constant
     u = olfati_saber_acceleration(params, view)
     return clamp_speed(view.vel[view.i] + t * u, params.phi_max)
 

@@ -87,7 +87,7 @@ drone of the batch on its own, with its own rounds. Without the kernels the pure
 one drone after another (under ``vmap`` every drone would sweep as many rounds as the
 slowest). Either way gives the same numbers.
 
-Pose noise (``Config.pos_noise_std``) is applied by ``sim`` before the backend sees ``pos``: the
+Pose noise (``Physics.pos_noise_std``) is applied by ``sim`` before the backend sees ``pos``: the
 image is rendered from and fused at the same believed pose, so the map stays registered to the
 world and the noise enters as a wrong believed position (as in the known mode); the frame-to-frame
 smearing of a map fused at noisy poses is not modelled (that would need the true pose too).
@@ -111,6 +111,7 @@ from goflock_jax import grid_astar, native
 from goflock_jax import occupancy as occ_lib
 from goflock_jax import raycast_depth as rd
 from goflock_jax.params import Config
+from goflock_jax.physics import Physics, default_physics
 from goflock_jax.types import Params, Percept, World, pytree_dataclass
 
 VISIBILITY_MODES = ("invisible", "visible", "masked")
@@ -170,35 +171,40 @@ def _wrap(a):
     return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
-def next_yaw(cfg: Config, yaw, p, v, w1_prev, goal) -> jax.Array:
-    """Heading rule (module docstring, item 1): new yaw f32[] of one drone."""
+def next_yaw(cfg: Config, yaw, p, v, w1_prev, goal, physics: Physics | None = None) -> jax.Array:
+    """Heading rule (module docstring, item 1): new yaw f32[] of one drone (``physics``: its
+    heading_gain / heading_min_speed, the defaults when None)."""
+    physics = default_physics() if physics is None else physics
     to_goal = goal[:2] - p[:2]
     if cfg.heading == "goal":
         target = jnp.arctan2(to_goal[1], to_goal[0])
     else:
         to_w1 = w1_prev[:2] - p[:2]
-        fast = jnp.sum(v[:2] ** 2) > cfg.heading_min_speed**2
+        fast = jnp.sum(v[:2] ** 2) > physics.heading_min_speed**2
         d = jnp.where(fast, v[:2], to_w1)
         target = jnp.arctan2(d[1], d[0])
-    return _wrap(yaw + cfg.heading_gain * _wrap(target - yaw))
+    return _wrap(yaw + physics.heading_gain * _wrap(target - yaw))
 
 
 def render(
-    cfg: Config, world: World, p, rotation, others, others_mask, key, level: bool = False
-) -> jax.Array:
+    cfg: Config, world: World, p, rotation, others, others_mask, key, level: bool = False,
+    physics: Physics | None = None,
+) -> jax.Array:  # fmt: skip
     """Depth image f32[H,W] of one drone (visibility mode, then the camera's noise model);
-    ``level`` (static): ``rotation`` is a yaw only (see ``raycast_depth.render_depth``)."""
+    ``level`` (static): ``rotation`` is a yaw only (see ``raycast_depth.render_depth``);
+    ``physics``: the other drones' radius (the defaults when None)."""
     cam = cfg.camera
+    radius = (default_physics() if physics is None else physics).drone_radius
     if cfg.drone_visibility == "invisible":
         depth = rd.render_depth(world, cam, p, rotation, level=level)
     else:
         depth = rd.render_depth(
-            world, cam, p, rotation, others=others, other_radius=cfg.drone_radius,
+            world, cam, p, rotation, others=others, other_radius=radius,
             others_mask=others_mask, level=level,
         )  # fmt: skip
         if cfg.drone_visibility == "masked":
             depth = rd.mask_drones(
-                depth, cam, p, rotation, others, radius=cfg.drone_radius, others_mask=others_mask
+                depth, cam, p, rotation, others, radius=radius, others_mask=others_mask
             )
     if cam.depth_noise_std0 > 0 or cam.depth_noise_quadratic > 0 or cam.dropout_prob > 0:
         depth = rd.apply_depth_noise(depth, cam, key)
@@ -336,7 +342,8 @@ def move_window(cfg: Config, world: World, log_odds, origin, goal_seed, p):
     return (*jax.lax.cond(move, shift, lambda window: window, window), move)
 
 
-def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, body_rot=None):
+def _sense(params, physics, cfg: Config, world: World, state_i, i, p, v, others, key,
+           body_rot=None):  # fmt: skip
     """Steps 1, 3 and 4 for drone i, whose window ``move_window`` has already placed: returns
     (log_odds, yaw). With ``body_rot`` f32[3,3] (a rigid-body drone's body → world rotation)
     the camera is fixed to the body, tilt included, instead of following the heading rule."""
@@ -344,7 +351,7 @@ def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, bod
     goal = world.goal.astype(jnp.float32)
     # 1. heading
     if body_rot is None:
-        yaw = next_yaw(cfg, yaw, p, v, w1_prev, goal)
+        yaw = next_yaw(cfg, yaw, p, v, w1_prev, goal, physics)
         rotation = rd.yaw_pitch_rotation(yaw)
     else:  # body frame = camera frame: x forward, y left, z up
         rotation = body_rot
@@ -352,7 +359,9 @@ def _sense(params, cfg: Config, world: World, state_i, i, p, v, others, key, bod
     # 2. window: moved by update() (move_window)
     # 3. image, 4. map
     others_mask = jnp.arange(others.shape[0]) != i
-    depth = render(cfg, world, p, rotation, others, others_mask, key, level=body_rot is None)
+    depth = render(
+        cfg, world, p, rotation, others, others_mask, key, level=body_rot is None, physics=physics
+    )
     log_odds = integrate_projective(log_odds, origin, cfg.grid_cell, depth, cfg.camera, p, rotation)
     return log_odds, yaw
 
@@ -397,10 +406,14 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     return Percept(w1=w1, w2=near.point, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
 
 
-def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel, key, rot=None):
+def update(
+    params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel, key, rot=None,
+    physics: Physics | None = None,
+):  # fmt: skip
     """One perception update of every drone (see the module docstring); rot f32[M,3,3]: the
     body attitudes of rigid-body drones (the camera then follows the body), None for the
-    point mass."""
+    point mass; physics: the heading rule's constants and the drone radius (None: defaults)."""
+    physics = default_physics() if physics is None else physics
     m = pos.shape[0]
     pos = jax.lax.stop_gradient(pos.astype(jnp.float32))
     vel = jax.lax.stop_gradient(vel.astype(jnp.float32))
@@ -412,10 +425,12 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     # Sensing (steps 1, 3, 4) vmapped over the drones (see the module docstring on the loops).
     xs = (rows, jnp.arange(m), pos, vel, keys)
     if rot is None:
-        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4]))(*xs)
+        sensed = jax.vmap(lambda *x: _sense(params, physics, cfg, world, *x[:4], pos, x[4]))(*xs)
     else:
         rot = jax.lax.stop_gradient(rot.astype(jnp.float32))
-        sensed = jax.vmap(lambda *x: _sense(params, cfg, world, *x[:4], pos, x[4], x[5]))(*xs, rot)
+        sensed = jax.vmap(lambda *x: _sense(params, physics, cfg, world, *x[:4], pos, x[4], x[5]))(
+            *xs, rot
+        )
     log_odds, yaw = sensed
     plan_in = (origin, log_odds, goal_seed, state.free, state.dist, state.planned, moved)
     occupied, free, seed, init_d, warm = jax.vmap(lambda *x: _plan_inputs(params, cfg, world, *x))(
@@ -441,7 +456,9 @@ def update(params: Params, cfg: Config, world: World, state: DepthMaps, pos, vel
     return jax.lax.stop_gradient((new_state, percepts, jnp.all(converged)))
 
 
-def depth_images(cfg: Config, world: World, state: DepthMaps, pos, key=None) -> jax.Array:
+def depth_images(
+    cfg: Config, world: World, state: DepthMaps, pos, key=None, physics: Physics | None = None
+) -> jax.Array:
     """The images f32[M,H,W] the drones would take now from ``pos`` with their current yaw
     (inspection and tests; the update renders its own after turning)."""
     m = pos.shape[0]
@@ -449,7 +466,7 @@ def depth_images(cfg: Config, world: World, state: DepthMaps, pos, key=None) -> 
 
     def one(i, p, yaw, k):
         rot = rd.yaw_pitch_rotation(yaw)
-        return render(cfg, world, p, rot, pos, jnp.arange(m) != i, k, level=True)
+        return render(cfg, world, p, rot, pos, jnp.arange(m) != i, k, level=True, physics=physics)
 
     return jax.vmap(one)(jnp.arange(m), pos, state.yaw, jax.random.split(key, m))
 

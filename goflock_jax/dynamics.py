@@ -4,7 +4,7 @@ Point mass (default): first-order velocity tracking with an acceleration limit,
 
     a = clip_norm((v_cmd + ε - v) / T_v, a_max),   v' = v + a·dt,   x' = x + (v + v')/2 · dt,
 
-with T_v = ``Config.vel_time_constant`` (0.3 s) and a_max = ``Config.max_accel`` (6 m/s²): a
+with T_v = ``Physics.vel_time_constant`` (0.3 s) and a_max = ``Physics.max_accel`` (6 m/s²): a
 small multirotor under a velocity controller reaches 95 % of a step in about 1 s. ε ~ N(0,
 ``vel_noise_std``²) per tick and axis models the velocity tracking error of the paper's real
 drones (~0.3 m/s; off by default).
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 from goflock_jax.apf import safe_norm
 from goflock_jax.params import Config
+from goflock_jax.physics import Physics, default_physics
 from goflock_jax.types import pytree_dataclass
 
 
@@ -36,9 +37,10 @@ def point_mass_step(
     vel_noise_std: float = 0.0,
     key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Advance positions/velocities f32[M,3] one tick of dt seconds under v_cmd f32[M,3]."""
-    if vel_noise_std > 0.0:
-        v_cmd = v_cmd + vel_noise_std * jax.random.normal(key, v_cmd.shape, v_cmd.dtype)
+    """Advance positions/velocities f32[M,3] one tick of dt seconds under v_cmd f32[M,3];
+    time_constant, max_accel, vel_noise_std: numbers or traced f32[] (no noise without key)."""
+    if key is not None:
+        v_cmd = tracking_noise(vel_noise_std, v_cmd, key)
     accel = (v_cmd - vel) / time_constant
     norm = safe_norm(accel)[..., None]
     accel = accel * jnp.minimum(1.0, max_accel / jnp.maximum(norm, 1e-12))
@@ -68,24 +70,27 @@ class Dynamics(NamedTuple):
 _HEADING_MIN_SPEED = 0.3  # m/s: below this a quadrotor keeps its yaw
 
 
-def _tracking_noise(cfg: Config, v_cmd: jax.Array, key: jax.Array) -> jax.Array:
-    if cfg.vel_noise_std == 0.0:
-        return v_cmd
-    return v_cmd + cfg.vel_noise_std * jax.random.normal(key, v_cmd.shape, v_cmd.dtype)
+def tracking_noise(std, v_cmd: jax.Array, key: jax.Array) -> jax.Array:
+    """v_cmd + std·N(0, 1) per agent and axis; exactly v_cmd where std (traced) is 0."""
+    noisy = v_cmd + std * jax.random.normal(key, v_cmd.shape, v_cmd.dtype)
+    return jnp.where(std == 0.0, v_cmd, noisy)
 
 
-def make_dynamics(cfg: Config, world=None) -> Dynamics:
+def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dynamics:
     """The drone model named by ``cfg.dynamics``, stepping one navigation tick (1/nav_hz s).
     ``world`` (a World, traced or not) is needed by MJX under ``collision_response =
     "contact"``: its obstacles become MuJoCo geoms (`quadrotor.contact_mj_model`).
+    ``physics`` (traced Physics; None: the defaults) gives the time constant, the acceleration
+    and yaw-rate limits, the tracking noise and the contact sphere's radius.
 
     - ``point``: `point_mass_step`.
     - ``quadrotor`` / ``mjx``: the rigid-body X-frame of `quadrotor` (JAX twin / MuJoCo MJX)
       under its cascaded velocity controller at ``cfg.physics_hz``; the yaw follows the
       horizontal velocity command (nose forward, so a body-fixed camera looks where the drone
-      goes) at most at ``cfg.max_yaw_rate``, held when the command is slower than 0.3 m/s.
+      goes) at most at ``physics.max_yaw_rate``, held when the command is slower than 0.3 m/s.
       Velocity tracking noise, when configured, perturbs the command as for the point mass.
     """
+    physics = default_physics() if physics is None else physics
     if cfg.dynamics == "point":
 
         def init(pos):
@@ -93,8 +98,8 @@ def make_dynamics(cfg: Config, world=None) -> Dynamics:
 
         def step(state, v_cmd, key):
             pos, vel = point_mass_step(
-                state.pos, state.vel, v_cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel,
-                cfg.vel_noise_std, key,
+                state.pos, state.vel, v_cmd, cfg.dt, physics.vel_time_constant,
+                physics.max_accel, physics.vel_noise_std, key,
             )  # fmt: skip
             return PointMass(pos, vel)
 
@@ -108,11 +113,11 @@ def make_dynamics(cfg: Config, world=None) -> Dynamics:
         raise ValueError("dynamics = 'mjx' with collision_response = 'contact' needs the world")
     quad = quadrotor.make_quadrotor_dynamics(
         cfg.dynamics, cfg.dt, cfg.physics_hz, obstacles=world if touching else None,
-        drone_radius=cfg.drone_radius,
+        drone_radius=physics.drone_radius,
     )  # fmt: skip
 
     def quad_step(state, v_cmd, key):
-        v_cmd = _tracking_noise(cfg, v_cmd, key)
+        v_cmd = tracking_noise(physics.vel_noise_std, v_cmd, key)
         moving = safe_norm(v_cmd[:, :2]) > _HEADING_MIN_SPEED
         # where() on the inputs too: arctan2's gradient at (0, 0) is NaN.
         heading = jnp.arctan2(
@@ -122,7 +127,8 @@ def make_dynamics(cfg: Config, world=None) -> Dynamics:
         # reverses) otherwise saturate the attitude loop and cost the drone its track.
         error = jnp.where(moving, heading - state.yaw_des, 0.0)
         error = jnp.arctan2(jnp.sin(error), jnp.cos(error))  # wrap to (-π, π]
-        step = cfg.max_yaw_rate * cfg.dt
+        # rate / nav_hz: one float32 rounding (for the default rates, the float32 of rate·dt)
+        step = physics.max_yaw_rate / cfg.nav_hz
         return quad.step_fn(state, v_cmd, state.yaw_des + jnp.clip(error, -step, step))
 
     return Dynamics(lambda pos: quad.init_fn(pos), quad_step)

@@ -28,8 +28,9 @@ from tqdm.auto import tqdm
 
 from goflock_jax import metrics, parallel
 from goflock_jax import world as world_lib
-from goflock_jax.checks import check_delta, check_grid
+from goflock_jax.checks import check_delta, check_grid, check_physics
 from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
+from goflock_jax.physics import Physics, default_physics, physics_to_dict
 from goflock_jax.types import Params, World
 
 # collision_response says how the collision flags were counted: under "stop" the run ended at
@@ -57,6 +58,8 @@ class Study:
     seed         study seed
     chunk        scenarios per compiled call (rounded up to a multiple of the device count)
     devices      local devices to shard each chunk over (None: all)
+    physics      the physical and sensor model, scalar leaves (None: the defaults); traced,
+                 so another value flies in the same compiled program
     """
 
     params: Params
@@ -69,6 +72,11 @@ class Study:
     seed: int = 0
     chunk: int = 8
     devices: int | None = None
+    physics: Physics | None = None
+
+    def __post_init__(self):
+        if self.physics is None:
+            self.physics = default_physics()
 
     def describe(self) -> dict:
         return {
@@ -79,6 +87,7 @@ class Study:
             "runs": self.runs,
             "seed": self.seed,
             "params": params_to_dict(self.params),
+            "physics": physics_to_dict(self.physics),
             "config": dataclasses.asdict(self.cfg),
         }
 
@@ -186,6 +195,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     """
     validate_params(study.params)
     validate_config(study.cfg)
+    check_physics(study.physics, study.cfg)
     check_delta(study.params, study.cfg)
     for c in study.controllers:
         validate_config(dataclasses.replace(study.cfg, controller=c))
@@ -335,7 +345,7 @@ def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, ids: list[int]
     base = jax.random.PRNGKey(study.seed)
     runs = list(ids) + [ids[-1]] * (size - len(ids))
     keys = jnp.stack([jax.random.fold_in(base, r) for r in runs])
-    m, traj = parallel.chunk_runner(cfg, n_devices)(study.params, batch, keys)
+    m, traj = parallel.chunk_runner(cfg, n_devices)(study.params, batch, keys, study.physics)
     m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
     m["planner_converged"] = np.asarray(traj.planner_converged)
     rows, trajs = [], {}

@@ -24,8 +24,10 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from goflock_jax import metrics
+from goflock_jax.checks import check_physics
 from goflock_jax.params import Config
-from goflock_jax.sim import over_scenarios, rollout
+from goflock_jax.physics import Physics, broadcast_physics, default_physics
+from goflock_jax.sim import rollout_scenarios
 
 AXIS = "scenarios"
 
@@ -49,13 +51,26 @@ def padded_chunk(chunk: int, n_devices: int) -> int:
     return -(-chunk // n_devices) * n_devices
 
 
-@functools.lru_cache(maxsize=32)
 def chunk_runner(cfg: Config, n_devices: int):
-    """Jitted ``(params, worlds, keys) -> (RunMetrics, Trajectory)`` over a leading batch axis
-    (size a multiple of n_devices), sharded over the first n_devices local devices."""
+    """``(params, worlds, keys, physics=None) -> (RunMetrics, Trajectory)`` over a leading
+    batch axis (size a multiple of n_devices), sharded over the first n_devices local devices;
+    each physics leaf a scalar or f32[B] (None: the defaults). One compile per (cfg, shapes):
+    the physics values are traced."""
+    compiled = _compiled_chunk_runner(cfg, n_devices)
 
-    def run_local(params, worlds, keys):
-        traj = over_scenarios(cfg, lambda w, k: rollout(params, cfg, w, k), worlds, keys)
+    def run(params, worlds, keys, physics: Physics | None = None):
+        physics = default_physics() if physics is None else physics
+        check_physics(physics, cfg, np.shape(keys)[0])
+        return compiled(params, broadcast_physics(physics, np.shape(keys)[0]), worlds, keys)
+
+    run._cache_size = compiled._cache_size  # compiles so far
+    return run
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_chunk_runner(cfg: Config, n_devices: int):
+    def run_local(params, physics, worlds, keys):
+        traj = rollout_scenarios(params, physics, cfg, worlds, keys, batched_params=False)
         return metrics.batch_run_metrics(cfg, traj, worlds.starts, worlds.goal), traj
 
     if n_devices == 1:
@@ -64,7 +79,7 @@ def chunk_runner(cfg: Config, n_devices: int):
     # check_vma=False: the per-device body is ordinary single-device code (scans whose carries
     # start from constants), not collective code whose replication JAX needs to track.
     sharded = jax.shard_map(
-        run_local, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS)), out_specs=P(AXIS),
+        run_local, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS), P(AXIS)), out_specs=P(AXIS),
         check_vma=False,
     )  # fmt: skip
     return jax.jit(sharded)

@@ -15,6 +15,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from goflock_jax.physics import PHYSICS_DEFAULTS
 from goflock_jax.raycast_depth import Camera
 from goflock_jax.types import PARAM_DEFAULTS, Params
 
@@ -31,7 +32,9 @@ COLLISION_RESPONSES = ("stop", "pass", "contact")
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Static configuration: counts, shapes, rates and variant names (hashable; changing a
-    field recompiles).
+    field recompiles). The continuous physical and sensor constants (time constant,
+    acceleration and yaw-rate limits, noise levels, drone radius, heading and siphon gains)
+    are the traced `goflock_jax.physics.Physics`; docs/config.md lists every field.
 
     n_neighbours        |N^nbr|, neighbours each agent reacts to (paper: 3)
     controller          velocity-command law, one of CONTROLLERS
@@ -46,21 +49,15 @@ class Config:
     collision_response  what a collision does, one of COLLISION_RESPONSES: stop (the episode
                         ends at the first one) | pass (counted, the flight goes on, drones fly
                         through obstacles) | contact (counted, the flight goes on, each drone
-                        is a sphere of drone_radius that cannot enter an obstacle and slides
-                        along its surface: goflock_jax.contact, MuJoCo contacts under mjx;
-                        a touch is a collision, so drone_radius < collision_radius)
+                        is a sphere of Physics.drone_radius that cannot enter an obstacle and
+                        slides along its surface: goflock_jax.contact, MuJoCo contacts under
+                        mjx; a touch is a collision, so drone_radius < collision_radius)
     grid_cell           planner voxel edge (m)
     grid_shape          planner grid (X, Y, Z) cells; the known map covers the world's bounds
     wavefront_rounds    cap on wavefront sweep rounds (flagged when hit)
     path_steps          cells followed down the distance field when choosing w1
     segment_samples     samples along agent→w1 when locating w3
-    vel_time_constant   point mass: first-order velocity tracking time constant (s)
-    max_accel           point mass: acceleration limit (m/s²)
     physics_hz          quadrotor/mjx: physics and inner-controller rate; nav_hz must divide it
-    max_yaw_rate        quadrotor/mjx: the yaw follows the velocity command at most this fast
-                        (rad/s)
-    pos_noise_std       std of the position each agent believes (m; paper's UWB: 0.5)
-    vel_noise_std       std of the velocity tracking error (m/s; paper's drones: ~0.3)
     smooth_temperature  APF smooth-surrogate temperature (0 = the paper's exact form; >0 only
                         while tuning, see apf.py)
     scenario_loop       how a batch of scenarios is evaluated: vmap (all at once, best for the
@@ -72,18 +69,10 @@ class Config:
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
     map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone
     drone_visibility    other drones in the image: invisible | visible | masked
-    drone_radius        a drone is a sphere of this radius (m): its image under depth
-                        perception, its body under collision_response = contact (0.15 m:
-                        two drones touch at the 0.30 m collision radius)
     heading             camera yaw rule: velocity (smoothed, toward w1 when slow) | goal
-    heading_gain        fraction of the yaw error corrected per perception update, (0, 1]
-    heading_min_speed   below this horizontal speed the camera turns toward w1 (m/s)
     recenter_margin     the window moves when the drone is more cells than this off centre
     warm_start          start the wavefront from the last field when that stays exact
     inflate_max_cells   static bound of the traced inflation radius δ (cells)
-    siphon_gain         mcguire: magnitude of the siphoning velocity C_siphon (m/s)
-    siphon_stuck_speed  mcguire: a blind agent whose progress toward g is below this is
-                        stuck (m/s)
     baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
                         direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
                         eq. 5 dropped with w3/w4, and every baseline flight collides)
@@ -114,28 +103,18 @@ class Config:
     wavefront_rounds: int = 24
     path_steps: int = 64
     segment_samples: int = 32
-    vel_time_constant: float = 0.3
-    max_accel: float = 6.0
     physics_hz: float = 300.0
-    max_yaw_rate: float = 1.5
-    pos_noise_std: float = 0.0
-    vel_noise_std: float = 0.0
     smooth_temperature: float = 0.0
     scenario_loop: str = "auto"
     # depth perception
     camera: Camera = Camera()
     map_shape: tuple[int, int, int] = (40, 40, 16)
     drone_visibility: str = "invisible"
-    drone_radius: float = 0.15
     heading: str = "velocity"
-    heading_gain: float = 0.5
-    heading_min_speed: float = 0.3
     recenter_margin: int = 4
     warm_start: bool = True
     inflate_max_cells: int = 2
     # baseline controllers (see goflock_jax.controllers)
-    siphon_gain: float = 1.0
-    siphon_stuck_speed: float = 0.5
     baseline_eq5: bool = True
     # readings of choices the paper leaves open
     eq5_gate: str = "obstacle"
@@ -166,10 +145,21 @@ REMOVED_CONFIG_FIELDS = {
 _generated_config_init = Config.__init__
 
 
+def physics_field_message(name: str) -> str:
+    """What to say when a Physics field is given to Config."""
+    return (
+        f"{name} is a field of the traced physical model Physics, not of Config: "
+        f"make_physics({name}=...) and pass physics= to the rollout or Study (--set {name}=... "
+        "and the [physics] table of --config files do this)"
+    )
+
+
 @functools.wraps(_generated_config_init)
 def _config_init(self, *args, **kwargs):
     for name in REMOVED_CONFIG_FIELDS.keys() & kwargs.keys():
         raise ValueError(REMOVED_CONFIG_FIELDS[name])
+    for name in PHYSICS_DEFAULTS.keys() & kwargs.keys():
+        raise ValueError(physics_field_message(name))
     _generated_config_init(self, *args, **kwargs)
 
 
@@ -269,21 +259,16 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
     for name, choices in _CONFIG_CHOICES.items():
         if getattr(cfg, name) not in choices:
             raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
-    positive = ["nav_hz", "perception_hz", "t_max", "goal_radius", "grid_cell",
-                "vel_time_constant", "max_accel", "physics_hz", "max_yaw_rate"]  # fmt: skip
+    positive = ["nav_hz", "perception_hz", "t_max", "goal_radius", "grid_cell", "physics_hz"]
     for name in positive:
         value = getattr(cfg, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ValueError(f"Config.{name} = {value!r} must be a finite number in (0, inf)")
-    for name in ["collision_radius", "pos_noise_std", "vel_noise_std", "smooth_temperature"]:
+    for name in ["collision_radius", "smooth_temperature"]:
         value = getattr(cfg, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
             raise ValueError(f"Config.{name} = {value!r} must be a finite number in [0, inf)")
     # baseline controllers
-    for name in ["siphon_gain", "siphon_stuck_speed"]:
-        value = getattr(cfg, name)
-        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"Config.{name} = {value!r} must be a finite number in [0, inf)")
     if not isinstance(cfg.baseline_eq5, bool):
         raise ValueError(f"Config.baseline_eq5 = {cfg.baseline_eq5!r} must be true or false")
     for name, choices in READING_CHOICES.items():
@@ -323,20 +308,7 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
                           ("heading", ("velocity", "goal"))):  # fmt: skip
         if getattr(cfg, name) not in choices:
             raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
-    for name, lo_ok in (("drone_radius", False), ("heading_min_speed", True)):
-        value = getattr(cfg, name)
-        if not (isinstance(value, int | float) and math.isfinite(value)
-                and (value >= 0 if lo_ok else value > 0)):  # fmt: skip
-            raise ValueError(f"Config.{name} = {value!r} must be a finite number "
-                             f"in {'[0' if lo_ok else '(0'}, inf)")  # fmt: skip
-    if not (isinstance(cfg.heading_gain, int | float) and 0 < cfg.heading_gain <= 1):
-        raise ValueError(f"Config.heading_gain = {cfg.heading_gain!r} must be in (0, 1]")
-    if cfg.collision_response == "contact" and not cfg.drone_radius < cfg.collision_radius:
-        raise ValueError(
-            f"Config.drone_radius = {cfg.drone_radius} must be below collision_radius = "
-            f"{cfg.collision_radius} under collision_response = 'contact' (allowed: (0, "
-            f"{cfg.collision_radius})): a drone touching an obstacle is then a collision"
-        )
+    # (drone_radius < collision_radius under contact: physics.validate_physics with the cfg)
     for name in ("recenter_margin", "inflate_max_cells"):
         value = getattr(cfg, name)
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):

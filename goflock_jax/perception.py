@@ -95,10 +95,11 @@ def flock_percepts(cfg: Config, world: World, known: KnownMap, pos: jax.Array) -
 
 # Perception backends, selected by Config.perception. Each is a pair
 #   init(params, cfg, world, key) -> state
-#   update(params, cfg, world, state, pos f32[M,3], vel f32[M,3], key, rot=None)
+#   update(params, cfg, world, state, pos f32[M,3], vel f32[M,3], key, rot=None, physics=None)
 #       -> (state, Percept with leaves [M, ...], planner_converged bool[])
 # run once per scenario and once per perception period; pos/vel are the believed ones, rot
-# f32[M,3,3] the body attitudes of rigid-body drones (None for the point mass).
+# f32[M,3,3] the body attitudes of rigid-body drones (None for the point mass), physics the
+# traced physical and sensor model (`goflock_jax.physics.Physics`; None: its defaults).
 
 
 def _known_init(params: Params, cfg: Config, world: World, key) -> KnownMap:
@@ -106,8 +107,10 @@ def _known_init(params: Params, cfg: Config, world: World, key) -> KnownMap:
     return build_known_map(params, cfg, world)
 
 
-def _known_update(params, cfg: Config, world: World, state: KnownMap, pos, vel, key, rot=None):
-    del params, vel, key, rot
+def _known_update(
+    params, cfg: Config, world: World, state: KnownMap, pos, vel, key, rot=None, physics=None
+):
+    del params, vel, key, rot, physics
     return state, flock_percepts(cfg, world, state, pos), state.converged
 
 
@@ -128,5 +131,7 @@ def init_perception(params: Params, cfg: Config, world: World, key: jax.Array):
     return BACKENDS[cfg.perception][0](params, cfg, world, key)
 
 
-def update_perception(params, cfg: Config, world: World, state, pos, vel, key, rot=None):
-    return BACKENDS[cfg.perception][1](params, cfg, world, state, pos, vel, key, rot)
+def update_perception(
+    params, cfg: Config, world: World, state, pos, vel, key, rot=None, physics=None
+):
+    return BACKENDS[cfg.perception][1](params, cfg, world, state, pos, vel, key, rot, physics)

@@ -277,16 +277,29 @@ def contact_mj_model(
     return model
 
 
+_TEMPLATE_RADIUS = 0.15  # m: the cached template's contact sphere (`with_drone_radius` sets it)
+
+
 @functools.lru_cache(maxsize=8)
-def _contact_model_and_data(capacity: tuple[int, int, int], drone_radius: float, timestep: float):
+def _contact_model_and_data(capacity: tuple[int, int, int], timestep: float):
     with jax.ensure_compile_time_eval():
-        mj = contact_mj_model(capacity, drone_radius, timestep)
+        mj = contact_mj_model(capacity, _TEMPLATE_RADIUS, timestep)
         ids = {
             prefix: np.array([mj.geom(f"{prefix}{i}").id for i in range(n)], np.int32)
             for (prefix, _), n in zip(_OBSTACLE_KINDS, capacity, strict=True)
         }
+        ids["sphere"] = np.int32(mj.geom("contact_sphere").id)
         model = mjx.put_model(mj)
         return model, mjx.make_data(model), ids
+
+
+def with_drone_radius(model: mjx.Model, ids: dict, drone_radius) -> mjx.Model:
+    """``model`` (from `contact_mj_model`) with its contact sphere of ``drone_radius`` (m; a
+    number or a traced f32[], so the radius is part of the traced physical model)."""
+    i = ids["sphere"]
+    radius = jnp.asarray(drone_radius, jnp.float32)
+    size = model.geom_size.at[i, 0].set(radius)
+    return model.replace(geom_size=size, geom_rbound=model.geom_rbound.at[i].set(radius))
 
 
 def place_obstacles(model: mjx.Model, ids: dict, world) -> mjx.Model:
@@ -629,7 +642,8 @@ def make_quadrotor_dynamics(
     of ``nav_dt`` s per call with ``nav_dt * physics_hz`` (must be an integer) physics steps.
 
     ``obstacles`` (``"mjx"`` only): a goflock_jax World whose primitives become MuJoCo geoms
-    that the drone, a sphere of ``drone_radius``, touches (`contact_mj_model`).
+    that the drone, a sphere of ``drone_radius`` (a number or traced f32[]), touches
+    (`contact_mj_model`).
 
     ``init_fn(pos f32[M,3], yaw=0.0) -> QuadState`` and
     ``step_fn(state, v_cmd f32[M,3], yaw_cmd=None) -> QuadState`` are pure and jit/vmap-able;
@@ -661,10 +675,8 @@ def make_quadrotor_dynamics(
     else:
         from goflock_jax.world import world_capacity
 
-        template, data0, ids = _contact_model_and_data(
-            world_capacity(obstacles), float(drone_radius), dt
-        )
-        model = place_obstacles(template, ids, obstacles)
+        template, data0, ids = _contact_model_and_data(world_capacity(obstacles), dt)
+        model = with_drone_radius(place_obstacles(template, ids, obstacles), ids, drone_radius)
 
         def step_fn(state: QuadState, v_cmd, yaw_cmd=None) -> QuadState:
             return mjx_step(state, v_cmd, n, model=model, params=p, yaw_cmd=yaw_cmd, data0=data0)

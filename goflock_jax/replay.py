@@ -30,6 +30,7 @@ import numpy as np
 from goflock_jax import apf, experiment, extras, grid_astar, metrics, parallel, perception, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config, validate_params
+from goflock_jax.physics import make_physics
 from goflock_jax.raycast_depth import Camera
 from goflock_jax.types import World
 
@@ -88,6 +89,7 @@ def load_study(folder: str | Path) -> experiment.Study:
         n_agents=data["n_agents"],
         runs=data["runs"],
         seed=data["seed"],
+        physics=make_physics(**data.get("physics", {})),
     )
 
 
@@ -158,7 +160,7 @@ def fly(
         padded = list(ids) + [ids[-1]] * (size - len(ids))  # as experiment._run_chunk pads
         batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(ids)))
         keys = jnp.stack([jax.random.fold_in(base, r) for r in padded])
-        m, traj = runner(study.params, batch, keys)
+        m, traj = runner(study.params, batch, keys, study.physics)
         m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
         m["planner_converged"] = np.asarray(traj.planner_converged)
         for i, (run, name) in enumerate(zip(ids, names, strict=True)):
@@ -244,21 +246,21 @@ def _descent(cfg: Config, dist, origin, p, shape):
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _initial_carry(params, cfg: Config, world: World, key):
-    return sim._initial_carry(params, cfg, world, key)
+def _initial_carry(params, physics, cfg: Config, world: World, key):
+    return sim._initial_carry(params, physics, cfg, world, key)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _detail_period(params, cfg: Config, world: World, key, k, carry):
+def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
     """sim's period k, plus what it used: (new carry, its records, extras)."""
-    new, records = sim._period(params, cfg, world, key, k, carry, may_be_done=False)
+    new, records = sim._period(params, physics, cfg, world, key, k, carry, may_be_done=False)
     # The inputs of the period's perception update, derived as sim._period derives them.
     period_key = jax.random.fold_in(key, k)
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
-    believed = sim._believed(cfg, carry.body.pos, k_pose)
+    believed = sim._believed(physics, carry.body.pos, k_pose)
     rot = getattr(carry.body, "rot", None)
     pstate, percepts, _ = perception.update_perception(
-        params, cfg, world, carry.perception, believed, carry.body.vel, k_sense, rot
+        params, cfg, world, carry.perception, believed, carry.body.vel, k_sense, rot, physics
     )
     # Each tick's command, from the state before it, as the tick computes it.
     pos_before = jnp.concatenate([carry.body.pos[None], records.pos[:-1]])
@@ -267,8 +269,8 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
     def command(t, p, v):
         k_pos, _ = jax.random.split(jax.random.fold_in(period_key, t))
         return apf.flock_velocities(
-            params, cfg.controller, cfg.n_neighbours, sim._believed(cfg, p, k_pos), v,
-            percepts, world.goal, cfg=cfg,
+            params, cfg.controller, cfg.n_neighbours, sim._believed(physics, p, k_pos), v,
+            percepts, world.goal, cfg=cfg, physics=physics,
         )  # fmt: skip
 
     ticks = jnp.arange(cfg.perception_period)
@@ -285,7 +287,7 @@ def _detail_period(params, cfg: Config, world: World, key, k, carry):
             rotation = rd.yaw_pitch_rotation(pstate.yaw[i]) if rot is None else rot[i]
             depth = dp.render(
                 cfg, world, believed[i], rotation, believed, jnp.arange(m) != i, keys[i],
-                level=rot is None,
+                level=rot is None, physics=physics,
             )  # fmt: skip
             return depth, rotation
 
@@ -310,11 +312,11 @@ def detail(flight: Flight) -> Detail:
     cfg, study = flight.cfg, flight.study
     n_ticks = len(flight.pos)
     period = cfg.perception_period
-    carry = _initial_carry(study.params, cfg, flight.world, flight.key)
+    carry = _initial_carry(study.params, study.physics, cfg, flight.world, flight.key)
     recs, extras = [], []
     for k in range(-(-n_ticks // period)):
         carry, rec, ext = _detail_period(
-            study.params, cfg, flight.world, flight.key, jnp.int32(k), carry
+            study.params, study.physics, cfg, flight.world, flight.key, jnp.int32(k), carry
         )
         recs.append(jax.device_get(rec))
         extras.append(jax.device_get(ext))

@@ -34,6 +34,7 @@ from goflock_jax.apf import safe_norm
 from goflock_jax.checks import check_keys, check_rollout
 from goflock_jax.dynamics import make_dynamics
 from goflock_jax.params import Config
+from goflock_jax.physics import Physics, broadcast_physics, default_physics
 from goflock_jax.types import Params, Percept, Trajectory, World, pytree_dataclass, replace
 
 _INIT_KEY_DATA = 2**31  # fold_in data of the perception init key (periods use 0, 1, ...)
@@ -99,14 +100,15 @@ def _obstacle_clearance(cfg: Config, world: World, pos: jax.Array):
 
 
 def _initial_carry(
-    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None
-) -> _Carry:
+    params: Params, physics: Physics, cfg: Config, world: World, key: jax.Array,
+    perception_state=None,
+) -> _Carry:  # fmt: skip
     pos = world.starts.astype(jnp.float32)
     if perception_state is None:
         perception_state = initial_perception(params, cfg, world, key)
     min_obstacle, surf = _obstacle_clearance(cfg, world, pos)
     return _Carry(
-        body=make_dynamics(cfg, world).init(pos),
+        body=make_dynamics(cfg, world, physics).init(pos),
         done=jnp.array(False),
         min_interagent=min_pairwise_distance(pos),
         min_obstacle=min_obstacle,
@@ -116,14 +118,17 @@ def _initial_carry(
     )
 
 
-def _believed(cfg: Config, pos: jax.Array, key: jax.Array) -> jax.Array:
-    """Positions as the agents measure them (UWB-like Gaussian noise when configured)."""
-    if cfg.pos_noise_std == 0.0:
-        return pos
-    return pos + cfg.pos_noise_std * jax.random.normal(key, pos.shape, pos.dtype)
+def _believed(physics: Physics, pos: jax.Array, key: jax.Array) -> jax.Array:
+    """Positions as the agents measure them (UWB-like Gaussian noise of std pos_noise_std;
+    exactly pos where it is 0)."""
+    std = physics.pos_noise_std
+    return jnp.where(std == 0.0, pos, pos + std * jax.random.normal(key, pos.shape, pos.dtype))
 
 
-def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, may_be_done=True):
+def _period(
+    params: Params, physics: Physics, cfg: Config, world: World, key, k, carry: _Carry,
+    may_be_done=True,
+):  # fmt: skip
     """One perception period: refresh Percepts, then ``perception_period`` navigation ticks.
 
     ``may_be_done`` (static): the scenario may have ended before this period (``rollout_scan``
@@ -135,8 +140,8 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, ma
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
     pstate, percepts, converged = perception.update_perception(
-        params, cfg, world, carry.perception, _believed(cfg, carry.body.pos, k_pose),
-        carry.body.vel, k_sense, getattr(carry.body, "rot", None),
+        params, cfg, world, carry.perception, _believed(physics, carry.body.pos, k_pose),
+        carry.body.vel, k_sense, getattr(carry.body, "rot", None), physics,
     )  # fmt: skip
     converged = carry.converged & converged
     if may_be_done:
@@ -145,17 +150,17 @@ def _period(params: Params, cfg: Config, world: World, key, k, carry: _Carry, ma
         )
     # The ticks carry no perception state: it is reattached once, after them.
     carry = replace(carry, perception=None, converged=converged)
-    dynamics = make_dynamics(cfg, world)
+    dynamics = make_dynamics(cfg, world, physics)
 
     def tick(c: _Carry, t):
         k_pos, k_vel = jax.random.split(jax.random.fold_in(period_key, t))
         v_cmd = apf.flock_velocities(
-            params, cfg.controller, cfg.n_neighbours, _believed(cfg, c.body.pos, k_pos),
-            c.body.vel, percepts, world.goal, cfg=cfg,
+            params, cfg.controller, cfg.n_neighbours, _believed(physics, c.body.pos, k_pos),
+            c.body.vel, percepts, world.goal, cfg=cfg, physics=physics,
         )  # fmt: skip
         body = dynamics.step(c.body, v_cmd, k_vel)
         if _kinematic_contact(cfg):
-            pos, vel = contact.project(c.surface, body.pos, body.vel, cfg.drone_radius)
+            pos, vel = contact.project(c.surface, body.pos, body.vel, physics.drone_radius)
             body = replace(body, pos=pos, vel=vel)
         pos = body.pos
         min_inter = min_pairwise_distance(pos)
@@ -194,19 +199,22 @@ def _trajectory(records: _Record, converged) -> Trajectory:
 
 
 def rollout(
-    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None
-) -> Trajectory:
+    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None, *,
+    physics: Physics | None = None,
+) -> Trajectory:  # fmt: skip
     """Simulate one scenario until it ends (while-loop form; not reverse-differentiable).
 
     params: Params (scalar leaves); world: World of one scenario; key: PRNG key for noise;
-    perception_state: optional precomputed `initial_perception` (built here when None).
+    perception_state: optional precomputed `initial_perception` (built here when None);
+    physics: the physical and sensor model (scalar leaves; None: `physics.default_physics`).
     Returns a Trajectory of T = n_periods × perception_period ticks.
     Concrete inputs are checked first (`checks.check_rollout`: a ValueError naming the field).
     """
-    check_rollout(params, cfg, world)
-    carry0 = _initial_carry(params, cfg, world, key, perception_state)
+    physics = default_physics() if physics is None else physics
+    check_rollout(params, cfg, world, physics=physics)
+    carry0 = _initial_carry(params, physics, cfg, world, key, perception_state)
     n_periods = _n_periods(cfg)
-    _, record_shape = jax.eval_shape(lambda: _period(params, cfg, world, key, 0, carry0))
+    _, record_shape = jax.eval_shape(lambda: _period(params, physics, cfg, world, key, 0, carry0))
     buffers = jax.tree_util.tree_map(
         lambda s: jnp.zeros((n_periods,) + s.shape, s.dtype), record_shape
     )
@@ -217,7 +225,7 @@ def rollout(
 
     def body(state):
         k, carry, bufs = state
-        carry, rec = _period(params, cfg, world, key, k, carry, may_be_done=False)
+        carry, rec = _period(params, physics, cfg, world, key, k, carry, may_be_done=False)
         bufs = jax.tree_util.tree_map(lambda b, r: b.at[k].set(r), bufs, rec)
         return k + 1, carry, bufs
 
@@ -240,22 +248,26 @@ def rollout(
 
 
 def rollout_scan(
-    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None
-) -> Trajectory:
+    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None, *,
+    physics: Physics | None = None,
+) -> Trajectory:  # fmt: skip
     """Same simulation as `rollout` over the full time limit, with ``lax.scan`` (differentiable
-    in params; each period is rematerialised on the backward pass by ``jax.checkpoint``).
-    perception_state: optional precomputed `initial_perception` (built here when None).
-    Concrete inputs are checked first, as in `rollout`."""
-    check_rollout(params, cfg, world)
-    carry0 = _initial_carry(params, cfg, world, key, perception_state)
+    in params and physics; each period is rematerialised on the backward pass by
+    ``jax.checkpoint``). perception_state: optional precomputed `initial_perception` (built
+    here when None); physics as in `rollout`. Concrete inputs are checked first."""
+    physics = default_physics() if physics is None else physics
+    check_rollout(params, cfg, world, physics=physics)
+    carry0 = _initial_carry(params, physics, cfg, world, key, perception_state)
     fixed = cfg.perception in STATIC_PERCEPTION_STATE
     pstate = carry0.perception
 
     @jax.checkpoint
     def body(carry, k):
         if not fixed:
-            return _period(params, cfg, world, key, k, carry)
-        carry, record = _period(params, cfg, world, key, k, replace(carry, perception=pstate))
+            return _period(params, physics, cfg, world, key, k, carry)
+        carry, record = _period(
+            params, physics, cfg, world, key, k, replace(carry, perception=pstate)
+        )
         return replace(carry, perception=None), record
 
     if fixed:
@@ -283,21 +295,36 @@ def over_scenarios(cfg: Config, fn, *xs):
 
 
 def batch_rollout(
-    params: Params, cfg: Config, worlds: World, keys: jax.Array, batched_params: bool = False
-) -> Trajectory:
+    params: Params, cfg: Config, worlds: World, keys: jax.Array, batched_params: bool = False,
+    *, physics: Physics | None = None,
+) -> Trajectory:  # fmt: skip
     """Run a batch of scenarios: worlds and keys stacked on a leading axis of size B; params
-    shared (scalar leaves) or, with ``batched_params=True``, one set per scenario. Concrete
-    inputs are checked before the (cached) compile, as in `rollout`."""
-    check_rollout(params, cfg, worlds, batched=True, batched_params=batched_params)
+    shared (scalar leaves) or, with ``batched_params=True``, one set per scenario; each
+    physics leaf a scalar (shared) or f32[B] (one value per scenario; None: the defaults).
+    Concrete inputs are checked before the (cached) compile, as in `rollout`."""
+    physics = default_physics() if physics is None else physics
+    check_rollout(params, cfg, worlds, batched=True, batched_params=batched_params,
+                  physics=physics)  # fmt: skip
     check_keys(keys, np.shape(worlds.starts)[0])
-    return _batch_rollout(params, cfg, worlds, keys, batched_params)
+    return _batch_rollout(params, physics, cfg, worlds, keys, batched_params)
+
+
+def rollout_scenarios(params, physics: Physics, cfg: Config, worlds: World, keys, batched_params):
+    """`rollout` of every scenario of a stacked batch (`over_scenarios`), traceable; physics
+    leaves scalar or f32[B] (broadcast to one value per scenario)."""
+    rows = broadcast_physics(physics, np.shape(keys)[0])
+    if batched_params:
+        return over_scenarios(
+            cfg, lambda p, ph, w, k: rollout(p, cfg, w, k, physics=ph), params, rows, worlds, keys
+        )
+    return over_scenarios(
+        cfg, lambda ph, w, k: rollout(params, cfg, w, k, physics=ph), rows, worlds, keys
+    )
 
 
 @partial(jax.jit, static_argnames=("cfg", "batched_params"))
-def _batch_rollout(params, cfg, worlds, keys, batched_params):
-    if batched_params:
-        return over_scenarios(cfg, lambda p, w, k: rollout(p, cfg, w, k), params, worlds, keys)
-    return over_scenarios(cfg, lambda w, k: rollout(params, cfg, w, k), worlds, keys)
+def _batch_rollout(params, physics, cfg, worlds, keys, batched_params):
+    return rollout_scenarios(params, physics, cfg, worlds, keys, batched_params)
 
 
 batch_rollout._cache_size = _batch_rollout._cache_size  # compiles so far (one per cfg, shape)

@@ -21,6 +21,7 @@ from goflock_jax import world as world_lib
 from goflock_jax.cli import _parse_set, _split_settings
 from goflock_jax.experiment import Study, format_table, run_study
 from goflock_jax.params import COLLISION_RESPONSES, PERCEPTIONS, Config, make_params
+from goflock_jax.physics import make_physics
 
 # The reported setting of Experiments 1, 2 and the ablation (and of the readings' defaults):
 # each drone's depth map, as the paper's method and simulations use it, and flights that go on
@@ -125,13 +126,13 @@ def make_study(
         controllers = chosen
     param_over, cfg_over = dict(params or {}), dict(config or {})
     cfg_over.setdefault("grid_shape", world_lib.SCENARIO_GRID[scenario])
-    user_params, user_cfg = _split_settings(_parse_set(args.set))
+    user_params, user_physics, user_cfg = _split_settings(_parse_set(args.set))
     param_over.update(user_params)
     cfg_over.update(user_cfg)
     return Study(
         params=make_params(**param_over), cfg=dataclasses.replace(Config(), **cfg_over),
         controllers=controllers, scenario=scenario, n_agents=n_agents, runs=runs,
-        seed=args.seed, chunk=max(1, min(args.chunk, runs)),
+        seed=args.seed, chunk=max(1, min(args.chunk, runs)), physics=make_physics(**user_physics),
     )  # fmt: skip
 
 

@@ -1,0 +1,161 @@
+"""The physical and sensor model (`Physics`, traced), with validation.
+
+`Physics` holds the continuous constants of the drones, their sensors and the reference
+controllers' physical terms. It is a pytree of float32 leaves passed to the rollouts beside
+`Params`: changing a value never recompiles, and in a batch each leaf is either a scalar
+(shared) or f32[B] (one value per scenario). What stays static lives in `Config` (shapes, rates,
+names, loop forms, and the task's definitions ``goal_radius`` / ``collision_radius``); the
+table of every field is docs/config.md.
+
+Every entry point validates here, before anything is compiled: a bad value raises a
+``ValueError`` that names the field and its allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from goflock_jax.types import pytree_dataclass
+
+
+@pytree_dataclass
+class Physics:
+    """Traced physical and sensor model; every field a float32 scalar (or f32[B] in a batch).
+
+    vel_time_constant   point mass: first-order velocity tracking time constant T_v (s);
+                        olfati-saber: the T of its velocity command v + T u
+    max_accel           point mass: acceleration limit (m/s²)
+    max_yaw_rate        quadrotor/mjx: the yaw follows the velocity command at most this fast
+                        (rad/s)
+    pos_noise_std       std of the position each agent believes (m; paper's UWB: 0.5)
+    vel_noise_std       std of the velocity tracking error (m/s; paper's drones: ~0.3)
+    drone_radius        a drone is a sphere of this radius (m): its image under depth
+                        perception, its body under collision_response = contact
+    heading_gain        depth camera: fraction of the yaw error corrected per update, (0, 1]
+    heading_min_speed   depth camera: below this horizontal speed it turns toward w1 (m/s)
+    siphon_gain         mcguire: magnitude of the siphoning velocity C_siphon (m/s)
+    siphon_stuck_speed  mcguire: a blind agent whose progress toward g is below this is
+                        stuck (m/s)
+    """
+
+    vel_time_constant: jax.Array
+    max_accel: jax.Array
+    max_yaw_rate: jax.Array
+    pos_noise_std: jax.Array
+    vel_noise_std: jax.Array
+    drone_radius: jax.Array
+    heading_gain: jax.Array
+    heading_min_speed: jax.Array
+    siphon_gain: jax.Array
+    siphon_stuck_speed: jax.Array
+
+
+PHYSICS_DEFAULTS = dict(
+    vel_time_constant=0.3, max_accel=6.0, max_yaw_rate=1.5, pos_noise_std=0.0,
+    vel_noise_std=0.0, drone_radius=0.15, heading_gain=0.5, heading_min_speed=0.3,
+    siphon_gain=1.0, siphon_stuck_speed=0.5,
+)  # fmt: skip
+
+# field → (lower, upper, lower inclusive, upper inclusive); upper may be inf (never inclusive).
+PHYSICS_RANGES = {
+    "vel_time_constant": (0.0, math.inf, False, False),
+    "max_accel": (0.0, math.inf, False, False),
+    "max_yaw_rate": (0.0, math.inf, False, False),
+    "pos_noise_std": (0.0, math.inf, True, False),
+    "vel_noise_std": (0.0, math.inf, True, False),
+    "drone_radius": (0.0, math.inf, False, False),
+    "heading_gain": (0.0, 1.0, False, True),
+    "heading_min_speed": (0.0, math.inf, True, False),
+    "siphon_gain": (0.0, math.inf, True, False),
+    "siphon_stuck_speed": (0.0, math.inf, True, False),
+}
+
+# units of the fields (docs/config.md, study settings)
+PHYSICS_UNITS = {
+    "vel_time_constant": "s", "max_accel": "m/s²", "max_yaw_rate": "rad/s", "pos_noise_std": "m",
+    "vel_noise_std": "m/s", "drone_radius": "m", "heading_gain": "1", "heading_min_speed": "m/s",
+    "siphon_gain": "m/s", "siphon_stuck_speed": "m/s",
+}  # fmt: skip
+
+
+def range_text(lo: float, hi: float, lo_inclusive: bool, hi_inclusive: bool) -> str:
+    right = "]" if hi_inclusive else ")"
+    return f"{'[' if lo_inclusive else '('}{lo:g}, {'inf' if math.isinf(hi) else f'{hi:g}'}{right}"
+
+
+def physics_field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(Physics)]
+
+
+def validate_physics(physics: Physics, cfg=None) -> Physics:
+    """Raise ``ValueError`` naming the first out-of-range field (scalar or batched leaves); with
+    a Config, also the rules across both (drone_radius < collision_radius under contact)."""
+    for name, (lo, hi, lo_in, hi_in) in PHYSICS_RANGES.items():
+        value = np.asarray(getattr(physics, name), dtype=np.float64)
+        ok_lo = value >= lo if lo_in else value > lo
+        ok_hi = value <= hi if hi_in else value < hi
+        if value.ndim > 1 or not (np.all(np.isfinite(value)) & np.all(ok_lo) & np.all(ok_hi)):
+            raise ValueError(
+                f"Physics.{name} = {value.tolist()} is outside the allowed range "
+                f"{range_text(lo, hi, lo_in, hi_in)} (finite; a scalar or one value per scenario)"
+            )
+    if cfg is not None and cfg.collision_response == "contact":
+        radius = np.asarray(physics.drone_radius, np.float64)
+        if not np.all(radius < cfg.collision_radius):
+            raise ValueError(
+                f"Physics.drone_radius = {radius.tolist()} must be below Config.collision_radius "
+                f"= {cfg.collision_radius} under collision_response = 'contact' (allowed: (0, "
+                f"{cfg.collision_radius})): a drone touching an obstacle is then a collision"
+            )
+    return physics
+
+
+def make_physics(**overrides) -> Physics:
+    """Defaults with ``overrides`` (a number, or a sequence of one value per scenario); validated,
+    leaves float32 (scalars, or f32[B])."""
+    unknown = set(overrides) - set(PHYSICS_DEFAULTS)
+    if unknown:
+        raise ValueError(
+            f"unknown Physics field(s) {sorted(unknown)}; known: {list(PHYSICS_DEFAULTS)}"
+        )
+    values = {}
+    for name, value in {**PHYSICS_DEFAULTS, **overrides}.items():
+        try:
+            values[name] = jnp.asarray(np.asarray(value, np.float64), jnp.float32)
+        except (TypeError, ValueError):
+            raise ValueError(f"Physics.{name} must be a number, got {value!r}") from None
+    return validate_physics(Physics(**values))
+
+
+def default_physics() -> Physics:
+    """The defaults (what a rollout given ``physics=None`` flies)."""
+    return Physics(**{k: jnp.float32(v) for k, v in PHYSICS_DEFAULTS.items()})
+
+
+def physics_to_dict(physics: Physics) -> dict:
+    """field → float (scalar leaves) or list of floats (batched leaves)."""
+    return {
+        f.name: np.asarray(getattr(physics, f.name), np.float64).tolist()
+        for f in dataclasses.fields(Physics)
+    }
+
+
+def batch_size(physics: Physics) -> int | None:
+    """The scenario count of batched leaves (None when every leaf is a scalar)."""
+    sizes = {np.shape(x)[0] for x in jax.tree_util.tree_leaves(physics) if np.ndim(x) == 1}
+    if len(sizes) > 1:
+        raise ValueError(f"Physics leaves batched with different sizes {sorted(sizes)}")
+    return sizes.pop() if sizes else None
+
+
+def broadcast_physics(physics: Physics, batch: int) -> Physics:
+    """Every leaf f32[batch] (scalars repeated), for a loop over the scenarios of a batch."""
+    n = batch_size(physics)
+    if n is not None and n != batch:
+        raise ValueError(f"Physics leaves have {n} values; the batch has {batch} scenarios")
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,)), physics)
