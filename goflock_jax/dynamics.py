@@ -39,11 +39,15 @@ def point_mass_step(
 ) -> tuple[jax.Array, jax.Array]:
     """Advance positions/velocities f32[M,3] one tick of dt seconds under v_cmd f32[M,3];
     time_constant, max_accel, vel_noise_std: numbers or traced f32[] (no noise without key)."""
+    # Written as XLA rewrites it for constant T_v and a_max (times the float32 reciprocal, the
+    # constant factor multiplied into the clip first), so traced values give the same bits; the
+    # noise is added to the error, so that v_cmd - vel fuses as it does without noise.
+    error = v_cmd - vel
     if key is not None:
-        v_cmd = tracking_noise(vel_noise_std, v_cmd, key)
-    accel = (v_cmd - vel) / time_constant
-    norm = safe_norm(accel)[..., None]
-    accel = accel * jnp.minimum(1.0, max_accel / jnp.maximum(norm, 1e-12))
+        error = error + vel_noise_std * jax.random.normal(key, error.shape, error.dtype)
+    inv_t = 1.0 / time_constant
+    norm = safe_norm(error * inv_t)[..., None]
+    accel = error * (jnp.minimum(1.0, max_accel / jnp.maximum(norm, 1e-12)) * inv_t)
     new_vel = vel + accel * dt
     new_pos = pos + 0.5 * (vel + new_vel) * dt
     return new_pos, new_vel
@@ -127,8 +131,9 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
         # reverses) otherwise saturate the attitude loop and cost the drone its track.
         error = jnp.where(moving, heading - state.yaw_des, 0.0)
         error = jnp.arctan2(jnp.sin(error), jnp.cos(error))  # wrap to (-π, π]
-        # rate / nav_hz: one float32 rounding (for the default rates, the float32 of rate·dt)
-        step = physics.max_yaw_rate / cfg.nav_hz
+        # rate / nav_hz, one float32 division (the barrier keeps XLA from multiplying by
+        # 1/nav_hz instead): for the default rates the float32 of rate·dt, as a constant rate gave
+        step = physics.max_yaw_rate / jax.lax.optimization_barrier(jnp.float32(cfg.nav_hz))
         return quad.step_fn(state, v_cmd, state.yaw_des + jnp.clip(error, -step, step))
 
     return Dynamics(lambda pos: quad.init_fn(pos), quad_step)

@@ -88,6 +88,13 @@ def range_text(lo: float, hi: float, lo_inclusive: bool, hi_inclusive: bool) -> 
     return f"{'[' if lo_inclusive else '('}{lo:g}, {'inf' if math.isinf(hi) else f'{hi:g}'}{right}"
 
 
+def shown(value) -> float | list:
+    """A float32 leaf as the shortest decimals that read back to it (0.3, not 0.30000001...)."""
+    value = np.asarray(value, np.float32)
+    flat = [float(str(v)) for v in value.ravel()]
+    return flat[0] if value.ndim == 0 else np.reshape(flat, value.shape).tolist()
+
+
 def physics_field_names() -> list[str]:
     return [f.name for f in dataclasses.fields(Physics)]
 
@@ -101,14 +108,14 @@ def validate_physics(physics: Physics, cfg=None) -> Physics:
         ok_hi = value <= hi if hi_in else value < hi
         if value.ndim > 1 or not (np.all(np.isfinite(value)) & np.all(ok_lo) & np.all(ok_hi)):
             raise ValueError(
-                f"Physics.{name} = {value.tolist()} is outside the allowed range "
+                f"Physics.{name} = {shown(value)} is outside the allowed range "
                 f"{range_text(lo, hi, lo_in, hi_in)} (finite; a scalar or one value per scenario)"
             )
     if cfg is not None and cfg.collision_response == "contact":
         radius = np.asarray(physics.drone_radius, np.float64)
         if not np.all(radius < cfg.collision_radius):
             raise ValueError(
-                f"Physics.drone_radius = {radius.tolist()} must be below Config.collision_radius "
+                f"Physics.drone_radius = {shown(radius)} must be below Config.collision_radius "
                 f"= {cfg.collision_radius} under collision_response = 'contact' (allowed: (0, "
                 f"{cfg.collision_radius})): a drone touching an obstacle is then a collision"
             )
@@ -138,11 +145,8 @@ def default_physics() -> Physics:
 
 
 def physics_to_dict(physics: Physics) -> dict:
-    """field → float (scalar leaves) or list of floats (batched leaves)."""
-    return {
-        f.name: np.asarray(getattr(physics, f.name), np.float64).tolist()
-        for f in dataclasses.fields(Physics)
-    }
+    """field → float (scalar leaves) or list of floats (batched leaves), as `shown`."""
+    return {f.name: shown(getattr(physics, f.name)) for f in dataclasses.fields(Physics)}
 
 
 def batch_size(physics: Physics) -> int | None:

@@ -247,13 +247,15 @@ def _descent(cfg: Config, dist, origin, p, shape):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _initial_carry(params, physics, cfg: Config, world: World, key):
-    return sim._initial_carry(params, physics, cfg, world, key)
+    return sim._initial_carry(params, cfg, world, key, physics=physics)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
     """sim's period k, plus what it used: (new carry, its records, extras)."""
-    new, records = sim._period(params, physics, cfg, world, key, k, carry, may_be_done=False)
+    new, records = sim._period(
+        params, cfg, world, key, k, carry, may_be_done=False, physics=physics
+    )
     # The inputs of the period's perception update, derived as sim._period derives them.
     period_key = jax.random.fold_in(key, k)
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))

@@ -100,9 +100,10 @@ def _obstacle_clearance(cfg: Config, world: World, pos: jax.Array):
 
 
 def _initial_carry(
-    params: Params, physics: Physics, cfg: Config, world: World, key: jax.Array,
-    perception_state=None,
+    params: Params, cfg: Config, world: World, key: jax.Array, perception_state=None,
+    physics: Physics | None = None,
 ) -> _Carry:  # fmt: skip
+    physics = default_physics() if physics is None else physics
     pos = world.starts.astype(jnp.float32)
     if perception_state is None:
         perception_state = initial_perception(params, cfg, world, key)
@@ -126,16 +127,18 @@ def _believed(physics: Physics, pos: jax.Array, key: jax.Array) -> jax.Array:
 
 
 def _period(
-    params: Params, physics: Physics, cfg: Config, world: World, key, k, carry: _Carry,
-    may_be_done=True,
+    params: Params, cfg: Config, world: World, key, k, carry: _Carry, may_be_done=True,
+    physics: Physics | None = None,
 ):  # fmt: skip
-    """One perception period: refresh Percepts, then ``perception_period`` navigation ticks.
+    """One perception period: refresh Percepts, then ``perception_period`` navigation ticks
+    (``physics``: the traced physical model; None: the defaults).
 
     ``may_be_done`` (static): the scenario may have ended before this period (``rollout_scan``
     runs every period), so the perception state must stay frozen. ``rollout``'s while loop
     runs no period of an ended scenario (under ``vmap`` too: a batched while loop keeps the
     carry of the rows whose condition is false), which saves a select over every drone's maps.
     """
+    physics = default_physics() if physics is None else physics
     period_key = jax.random.fold_in(key, k)
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
@@ -212,9 +215,11 @@ def rollout(
     """
     physics = default_physics() if physics is None else physics
     check_rollout(params, cfg, world, physics=physics)
-    carry0 = _initial_carry(params, physics, cfg, world, key, perception_state)
+    carry0 = _initial_carry(params, cfg, world, key, perception_state, physics)
     n_periods = _n_periods(cfg)
-    _, record_shape = jax.eval_shape(lambda: _period(params, physics, cfg, world, key, 0, carry0))
+    _, record_shape = jax.eval_shape(
+        lambda: _period(params, cfg, world, key, 0, carry0, physics=physics)
+    )
     buffers = jax.tree_util.tree_map(
         lambda s: jnp.zeros((n_periods,) + s.shape, s.dtype), record_shape
     )
@@ -225,7 +230,7 @@ def rollout(
 
     def body(state):
         k, carry, bufs = state
-        carry, rec = _period(params, physics, cfg, world, key, k, carry, may_be_done=False)
+        carry, rec = _period(params, cfg, world, key, k, carry, may_be_done=False, physics=physics)
         bufs = jax.tree_util.tree_map(lambda b, r: b.at[k].set(r), bufs, rec)
         return k + 1, carry, bufs
 
@@ -257,16 +262,16 @@ def rollout_scan(
     here when None); physics as in `rollout`. Concrete inputs are checked first."""
     physics = default_physics() if physics is None else physics
     check_rollout(params, cfg, world, physics=physics)
-    carry0 = _initial_carry(params, physics, cfg, world, key, perception_state)
+    carry0 = _initial_carry(params, cfg, world, key, perception_state, physics)
     fixed = cfg.perception in STATIC_PERCEPTION_STATE
     pstate = carry0.perception
 
     @jax.checkpoint
     def body(carry, k):
         if not fixed:
-            return _period(params, physics, cfg, world, key, k, carry)
+            return _period(params, cfg, world, key, k, carry, physics=physics)
         carry, record = _period(
-            params, physics, cfg, world, key, k, replace(carry, perception=pstate)
+            params, cfg, world, key, k, replace(carry, perception=pstate), physics=physics
         )
         return replace(carry, perception=None), record
 

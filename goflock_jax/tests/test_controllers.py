@@ -10,6 +10,7 @@ import pytest
 
 from goflock_jax import apf, controllers
 from goflock_jax.params import CONTROLLERS, Config, make_params, validate_config
+from goflock_jax.physics import make_physics
 from goflock_jax.types import Percept
 
 P = make_params(phi_max=100.0)  # φn=6, φg=6, φo=12, τ=3, σs=1.5, β=0.3; no clamping
@@ -26,13 +27,13 @@ def stack(percepts):
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *percepts)
 
 
-def view_of(pos, percepts, i=0, vel=None, k=None, goal=GOAL, cfg=None):
+def view_of(pos, percepts, i=0, vel=None, k=None, goal=GOAL, cfg=None, physics=None):
     pos = jnp.asarray(pos, jnp.float32)
     m = pos.shape[0]
     k = min(m - 1, 3) if k is None else k
     vel = jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, jnp.float32)
     nbrs = apf.nearest_neighbours(pos, i, k)
-    return apf.AgentView(jnp.int32(i), pos, vel, stack(percepts), nbrs, goal, cfg)
+    return apf.AgentView(jnp.int32(i), pos, vel, stack(percepts), nbrs, goal, cfg, physics)
 
 
 def law(name):
@@ -47,9 +48,9 @@ def test_every_config_name_has_a_law():
 
 def test_config_validation_of_controller_constants():
     with pytest.raises(ValueError, match="siphon_gain"):
-        validate_config(Config(siphon_gain=-1.0))
+        make_physics(siphon_gain=-1.0)
     with pytest.raises(ValueError, match="siphon_stuck_speed"):
-        validate_config(Config(siphon_stuck_speed=math.inf))
+        make_physics(siphon_stuck_speed=math.inf)
     with pytest.raises(ValueError, match="baseline_eq5"):
         validate_config(Config(baseline_eq5="yes"))
 
@@ -161,9 +162,9 @@ def siphon_scene():
 
 def test_siphon_points_to_nearest_free_neighbour():
     pos, pcs = siphon_scene()
-    cfg = Config(siphon_gain=4.0)
-    view = view_of(pos, pcs, cfg=cfg)
-    c = controllers.siphon_velocity(view, cfg.siphon_gain, cfg.siphon_stuck_speed)
+    physics = make_physics(siphon_gain=4.0)
+    view = view_of(pos, pcs, physics=physics)
+    c = controllers.siphon_velocity(view, physics.siphon_gain, physics.siphon_stuck_speed)
     np.testing.assert_allclose(c, [0.0, 4.0, 0.0], atol=1e-6)
     # mcguire = baseline + C_siphon (before the clamp).
     np.testing.assert_allclose(
@@ -285,12 +286,12 @@ def test_olfati_saber_terms_by_hand():
 
 
 def test_olfati_saber_velocity_command_and_clamp():
-    view = view_of([[0.0, 0, 0]], [one_percept()], k=0, cfg=Config(vel_time_constant=0.1))
+    view = view_of([[0.0, 0, 0]], [one_percept()], k=0, physics=make_physics(vel_time_constant=0.1))
     pm = make_params(phi_max=2.0)
     u = controllers.olfati_saber_acceleration(pm, view)
     v = law("olfati-saber")(pm, view)
     np.testing.assert_allclose(v, 0.1 * np.asarray(u), rtol=1e-5)  # |0.1 u| ≈ 1.59 < 2
-    v_slow = law("olfati-saber")(pm, dataclasses.replace(view, cfg=Config()))
+    v_slow = law("olfati-saber")(pm, dataclasses.replace(view, physics=make_physics()))
     assert float(jnp.linalg.norm(v_slow)) == pytest.approx(2.0, rel=1e-5)  # 0.3 u clamped
 
 

@@ -10,6 +10,7 @@ import pytest
 from goflock_jax import metrics, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params
+from goflock_jax.physics import make_physics
 
 # A small world: one tall box between 3 drones and the goal, on a coarse 24×16×6 grid.
 BOUNDS = [[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]]
@@ -34,20 +35,20 @@ def batch():
     return worlds, keys
 
 
-NOISY = dataclasses.replace(CFG, pos_noise_std=0.2, vel_noise_std=0.1)
+NOISY = make_physics(pos_noise_std=0.2, vel_noise_std=0.1)
 SINGLE = jax.jit(sim.rollout, static_argnums=1)  # one compile shared by the tests below
 
 
 @pytest.fixture(scope="module")
 def batched_traj(batch):
     worlds, keys = batch
-    return sim.batch_rollout(make_params(), NOISY, worlds, keys)
+    return sim.batch_rollout(make_params(), CFG, worlds, keys, physics=NOISY)
 
 
 def test_batch_equals_one_at_a_time_bitwise(batch, batched_traj):
     worlds, keys = batch
     for i in range(2):
-        alone = SINGLE(make_params(), NOISY, world_lib.world_at(worlds, i), keys[i])
+        alone = SINGLE(make_params(), CFG, world_lib.world_at(worlds, i), keys[i], physics=NOISY)
         for name in ("pos", "vel", "active", "min_interagent", "min_obstacle"):
             np.testing.assert_array_equal(
                 np.asarray(getattr(batched_traj, name)[i]), np.asarray(getattr(alone, name))
@@ -56,8 +57,8 @@ def test_batch_equals_one_at_a_time_bitwise(batch, batched_traj):
 
 def test_scenario_loops_agree_bitwise(batch, batched_traj):
     worlds, keys = batch
-    mapped = sim.batch_rollout(make_params(), dataclasses.replace(NOISY, scenario_loop="map"),
-                               worlds, keys)  # fmt: skip
+    mapped = sim.batch_rollout(make_params(), dataclasses.replace(CFG, scenario_loop="map"),
+                               worlds, keys, physics=NOISY)  # fmt: skip
     for name in ("pos", "vel", "active", "min_interagent", "min_obstacle", "w1"):
         np.testing.assert_array_equal(
             np.asarray(getattr(mapped, name)), np.asarray(getattr(batched_traj, name))
@@ -66,17 +67,17 @@ def test_scenario_loops_agree_bitwise(batch, batched_traj):
 
 def test_same_seed_same_result_and_noise_matters(batch, batched_traj):
     worlds, keys = batch
-    again = sim.batch_rollout(make_params(), NOISY, worlds, keys)
+    again = sim.batch_rollout(make_params(), CFG, worlds, keys, physics=NOISY)
     np.testing.assert_array_equal(np.asarray(again.pos), np.asarray(batched_traj.pos))
-    other = sim.batch_rollout(make_params(), NOISY, worlds, keys[::-1])
+    other = sim.batch_rollout(make_params(), CFG, worlds, keys[::-1], physics=NOISY)
     assert not np.array_equal(np.asarray(other.pos), np.asarray(batched_traj.pos))
 
 
 def test_no_recompile_for_new_gains(batch):
     worlds, keys = batch
-    sim.batch_rollout(make_params(), NOISY, worlds, keys)
+    sim.batch_rollout(make_params(), CFG, worlds, keys, physics=NOISY)
     size = sim.batch_rollout._cache_size()
-    sim.batch_rollout(make_params(phi_n=3.0, tau=2.5), NOISY, worlds, keys)
+    sim.batch_rollout(make_params(phi_n=3.0, tau=2.5), CFG, worlds, keys, physics=NOISY)
     assert sim.batch_rollout._cache_size() == size
 
 
@@ -95,22 +96,22 @@ def test_finished_scenarios_are_frozen():
         bounds=BOUNDS, starts=[[18.0, -1.0, 3.0], [18.0, 1.0, 3.0], [19.0, 0.0, 3.0]],
         goal=[21.0, 0.0, 3.0], capacity=(2, 1, 1),
     )  # fmt: skip
-    traj = SINGLE(make_params(), NOISY, w, jax.random.PRNGKey(0))
+    traj = SINGLE(make_params(), CFG, w, jax.random.PRNGKey(0), physics=NOISY)
     active = np.asarray(traj.active)
     assert active[0] and not active[-1]
     n = int(active.sum())
     pos = np.asarray(traj.pos)
     np.testing.assert_array_equal(pos[n:], np.broadcast_to(pos[n - 1], pos[n:].shape))
-    m = metrics.run_metrics(NOISY, traj, w.starts, w.goal)
+    m = metrics.run_metrics(CFG, traj, w.starts, w.goal)
     assert bool(m.arrived) and bool(m.success)
-    assert float(m.time_to_goal) == pytest.approx(n * NOISY.dt, rel=1e-5)
+    assert float(m.time_to_goal) == pytest.approx(n * CFG.dt, rel=1e-5)
 
 
 def test_scan_form_equals_while_form():
     w = small_world(0.3)
     key = jax.random.PRNGKey(3)
-    a = SINGLE(make_params(), NOISY, w, key)
-    b = jax.jit(sim.rollout_scan, static_argnums=1)(make_params(), NOISY, w, key)
+    a = SINGLE(make_params(), CFG, w, key, physics=NOISY)
+    b = jax.jit(sim.rollout_scan, static_argnums=1)(make_params(), CFG, w, key, physics=NOISY)
     np.testing.assert_allclose(np.asarray(a.pos), np.asarray(b.pos), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(a.active), np.asarray(b.active))
 

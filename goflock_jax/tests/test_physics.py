@@ -1,0 +1,206 @@
+"""The traced physical model: validation, batches of different Physics equal their scenarios
+alone bit for bit, the defaults equal physics=None, and another value never recompiles."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from goflock_jax import cli, sim
+from goflock_jax import world as world_lib
+from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.physics import PHYSICS_DEFAULTS, PHYSICS_RANGES, Physics, make_physics
+
+BOUNDS = [[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]]
+CFG = Config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=3.0, n_neighbours=2, path_steps=24)
+SINGLE = jax.jit(sim.rollout, static_argnums=1)
+
+
+def small_world(dy=0.0):
+    return world_lib.make_world(
+        boxes=[{"center": [12.0, dy, 0.0], "size": [1.0, 4.0, 100.0], "yaw": 0.1}],
+        bounds=BOUNDS, starts=[[3.0, -2.0 + dy, 3.0], [3.0, 1.0, 3.0], [5.5, 0.0, 3.0]],
+        goal=[21.0, 0.0, 3.0], capacity=(2, 1, 1),
+    )  # fmt: skip
+
+
+def test_defaults_and_float32_leaves():
+    p = make_physics()
+    for name, value in PHYSICS_DEFAULTS.items():
+        leaf = getattr(p, name)
+        assert leaf.dtype == jnp.float32 and leaf.shape == ()
+        assert float(leaf) == np.float32(value)
+    assert make_physics(max_accel=[4.0, 5.0]).max_accel.shape == (2,)
+
+
+@pytest.mark.parametrize("name", sorted(PHYSICS_RANGES))
+def test_out_of_range_values_name_the_field_and_range(name):
+    lo, hi, lo_in, hi_in = PHYSICS_RANGES[name]
+    bad = [lo - 1.0 if lo_in else lo, math.nan, math.inf]
+    if not math.isinf(hi):
+        bad.append(hi + 0.5)
+    for value in bad:
+        with pytest.raises(ValueError, match=rf"Physics\.{name} .*allowed range"):
+            make_physics(**{name: value})
+    # a batched leaf is checked element by element
+    with pytest.raises(ValueError, match=rf"Physics\.{name}"):
+        make_physics(**{name: [PHYSICS_DEFAULTS[name], bad[0]]})
+
+
+def test_unknown_and_non_numeric_fields_are_errors():
+    with pytest.raises(ValueError, match="unknown Physics field"):
+        make_physics(drone_mass=1.0)
+    with pytest.raises(ValueError, match="Physics.max_accel must be a number"):
+        make_physics(max_accel="fast")
+
+
+def test_physics_field_given_to_config_says_where_it_lives():
+    for name in PHYSICS_DEFAULTS:
+        with pytest.raises(ValueError, match=rf"{name} is a field of .*Physics"):
+            Config(**{name: 1.0})
+        with pytest.raises(ValueError, match="Physics"):
+            dataclasses.replace(Config(), **{name: 1.0})
+
+
+def test_drone_radius_below_collision_radius_under_contact():
+    cfg = dataclasses.replace(CFG, collision_response="contact")
+    validate_config(cfg)
+    w = small_world()
+    with pytest.raises(ValueError, match=r"Physics.drone_radius = 0.3 must be below Config.collision_radius"):
+        sim.rollout(make_params(), cfg, w, jax.random.PRNGKey(0), physics=make_physics(
+            drone_radius=0.3))  # fmt: skip
+    with pytest.raises(ValueError, match=r"Physics.drone_radius"):  # one scenario of a batch
+        sim.batch_rollout(
+            make_params(), cfg, world_lib.stack_worlds([w, w]), jax.random.split(
+                jax.random.PRNGKey(0), 2), physics=make_physics(drone_radius=[0.1, 0.35]),
+        )  # fmt: skip
+
+
+def test_batched_leaf_of_the_wrong_size_is_an_error():
+    worlds = world_lib.stack_worlds([small_world(0.3), small_world(-0.5)])
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    with pytest.raises(ValueError, match=r"Physics.max_accel has shape \(3,\)"):
+        sim.batch_rollout(make_params(), CFG, worlds, keys, physics=make_physics(
+            max_accel=[5.0, 6.0, 7.0]))  # fmt: skip
+
+
+VARIED = dict(  # one value per scenario; scenario 0 noiseless, scenario 1 noisy
+    pos_noise_std=[0.0, 0.4], vel_noise_std=[0.15, 0.0], vel_time_constant=[0.3, 0.5],
+    max_accel=[6.0, 3.5],
+)  # fmt: skip
+
+
+def test_batch_of_different_physics_equals_each_scenario_alone_bitwise():
+    worlds = world_lib.stack_worlds([small_world(0.3), small_world(-0.5)])
+    keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
+    for loop in ("vmap", "map"):
+        cfg = dataclasses.replace(CFG, scenario_loop=loop)
+        varied = make_physics(**VARIED)
+        batched = sim.batch_rollout(make_params(), cfg, worlds, keys, physics=varied)
+        for i in range(2):
+            scalar = make_physics(**{k: v[i] for k, v in VARIED.items()})
+            alone = SINGLE(make_params(), CFG, world_lib.world_at(worlds, i), keys[i],
+                           physics=scalar)  # fmt: skip
+            for name in ("pos", "vel", "active", "min_interagent", "min_obstacle", "w1"):
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(batched, name)[i]), np.asarray(getattr(alone, name))
+                )
+    # the values matter: scenario 1 alone under scenario 0's physics flies otherwise
+    other = SINGLE(make_params(), CFG, world_lib.world_at(worlds, 1), keys[1],
+                   physics=make_physics(**{k: v[0] for k, v in VARIED.items()}))  # fmt: skip
+    assert not np.array_equal(np.asarray(other.pos), np.asarray(batched.pos[1]))
+
+
+def test_explicit_default_physics_equals_none_bitwise():
+    w, key = small_world(0.3), jax.random.PRNGKey(4)
+    for run in (sim.rollout, jax.jit(sim.rollout, static_argnums=1)):
+        a = run(make_params(), CFG, w, key)
+        b = run(make_params(), CFG, w, key, physics=make_physics())
+        np.testing.assert_array_equal(np.asarray(a.pos), np.asarray(b.pos))
+        np.testing.assert_array_equal(np.asarray(a.vel), np.asarray(b.vel))
+
+
+def test_zero_noise_equals_the_noise_free_flight_bitwise():
+    """pos_noise_std = 0 is exactly no noise (the key is still split, the draw discarded)."""
+    w, key = small_world(-0.5), jax.random.PRNGKey(5)
+    quiet = SINGLE(make_params(), CFG, w, key, physics=make_physics(pos_noise_std=0.0))
+    noisy = SINGLE(make_params(), CFG, w, key, physics=make_physics(pos_noise_std=0.5))
+    assert not np.array_equal(np.asarray(quiet.pos), np.asarray(noisy.pos))
+    other_key = SINGLE(make_params(), CFG, w, jax.random.PRNGKey(6))
+    np.testing.assert_array_equal(np.asarray(quiet.pos), np.asarray(other_key.pos))
+
+
+class CompileCounter:
+    """Counts XLA backend compilations (jax.monitoring's compile-duration event)."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.count = 0
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+    def _listen(self, event, duration, **kwargs):
+        if event == self.EVENT:
+            self.count += 1
+
+    def close(self):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+
+
+def test_another_physics_value_does_not_recompile_a_batch_but_a_config_change_does():
+    worlds = world_lib.stack_worlds([small_world(0.3), small_world(-0.5)])
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    run = sim.batch_rollout
+    run(make_params(), CFG, worlds, keys, physics=make_physics(pos_noise_std=0.0))
+    size = run._cache_size()
+    counter = CompileCounter()
+    try:
+        run(make_params(), CFG, worlds, keys, physics=make_physics(pos_noise_std=0.5))
+        run(make_params(), CFG, worlds, keys, physics=make_physics(vel_time_constant=0.5))
+        run(make_params(), CFG, worlds, keys, physics=make_physics(
+            max_yaw_rate=2.0, drone_radius=0.2, heading_gain=0.7, siphon_gain=2.0))  # fmt: skip
+        assert run._cache_size() == size and counter.count == 0
+        run(make_params(), dataclasses.replace(CFG, t_max=2.0), worlds, keys)  # Config: compiles
+        assert run._cache_size() == size + 1 and counter.count >= 1
+    finally:
+        counter.close()
+
+
+def test_study_with_another_set_physics_value_does_not_recompile(tmp_path):
+    """`goflock run --set pos_noise_std=...` twice: the second study compiles nothing."""
+    world = tmp_path / "w.json"
+    world_lib.save_world(small_world(0.3), world)
+    args = ["run", "--world", str(world), "--runs", "2", "--chunk", "2", "--quiet",
+            "--devices", "1", "--set", "t_max=2", "--set", "n_neighbours=2",
+            "--set", "grid_cell=1.0", "--set", "path_steps=24"]  # fmt: skip
+    assert cli.main(args + ["--out", str(tmp_path / "a"), "--set", "pos_noise_std=0"]) == 0
+    counter = CompileCounter()
+    try:
+        for i, setting in enumerate(["pos_noise_std=0.5", "vel_time_constant=0.5"]):
+            out = str(tmp_path / f"b{i}")
+            assert cli.main(args + ["--out", out, "--set", setting]) == 0
+        assert counter.count == 0
+        assert cli.main(args + ["--out", str(tmp_path / "c"), "--set", "t_max=1.5"]) == 0
+        assert counter.count >= 1  # a Config field compiles again
+    finally:
+        counter.close()
+    runs = [(tmp_path / d / "runs.csv").read_text() for d in ("a", "b0", "b1")]
+    assert runs[0] != runs[1] and runs[0] != runs[2]  # the values were used
+
+
+def test_study_records_physics(tmp_path):
+    import json
+
+    world = tmp_path / "w.json"
+    world_lib.save_world(small_world(0.3), world)
+    out = tmp_path / "s"
+    assert cli.main(["run", "--world", str(world), "--runs", "1", "--quiet", "--devices", "1",
+                     "--set", "t_max=1", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
+                     "--set", "max_accel=4.5", "--out", str(out)]) == 0  # fmt: skip
+    study = json.loads((out / "study.json").read_text())
+    assert study["physics"]["max_accel"] == 4.5
+    assert "max_accel" not in json.dumps(study["config"])
+    assert isinstance(Physics(**study["physics"]), Physics)
