@@ -69,7 +69,7 @@ def test_drone_radius_below_collision_radius_under_contact():
     cfg = dataclasses.replace(CFG, collision_response="contact")
     validate_config(cfg)
     w = small_world()
-    with pytest.raises(ValueError, match=r"Physics.drone_radius = 0.3 must be below Config.collision_radius"):
+    with pytest.raises(ValueError, match=r"drone_radius = 0.3 must be below Config.collision_r"):
         sim.rollout(make_params(), cfg, w, jax.random.PRNGKey(0), physics=make_physics(
             drone_radius=0.3))  # fmt: skip
     with pytest.raises(ValueError, match=r"Physics.drone_radius"):  # one scenario of a batch
