@@ -16,6 +16,7 @@ from goflock_jax import world as world_lib
 from goflock_jax.dynamics import make_dynamics, point_mass_step
 from goflock_jax.experiment import world_seed
 from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.physics import make_physics, validate_physics
 from goflock_jax.types import replace
 
 R = 0.15  # Config.drone_radius
@@ -209,8 +210,7 @@ def test_contact_rollout_scan_equals_rollout_and_has_finite_gain_gradients(respo
 
 def test_contact_needs_drone_radius_below_collision_radius():
     with pytest.raises(ValueError, match="drone_radius"):
-        validate_config(dataclasses.replace(Config(), collision_response="contact",
-                                            drone_radius=0.3))  # fmt: skip
+        validate_physics(make_physics(drone_radius=0.3), Config(collision_response="contact"))
     with pytest.raises(ValueError, match=r"collision_response.*allowed.*'contact'"):
         validate_config(dataclasses.replace(Config(), collision_response="bounce"))
     with pytest.raises(ValueError, match="replaced by Config.collision_response"):

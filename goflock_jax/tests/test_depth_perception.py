@@ -13,6 +13,7 @@ from goflock_jax import depth_perception as dp
 from goflock_jax import sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.physics import make_physics
 from goflock_jax.raycast_depth import Camera
 
 CAM = Camera(width=16, height=12)
@@ -21,6 +22,7 @@ CFG = dataclasses.replace(
     grid_shape=(32, 24, 8), t_max=1.0, n_neighbours=1, path_steps=32, segment_samples=16,
 )  # fmt: skip
 PARAMS = make_params()
+RADIUS_03 = make_physics(drone_radius=0.3)
 BOUNDS = [[-4.0, -6.0, 0.0], [12.0, 6.0, 4.0]]
 
 
@@ -101,9 +103,9 @@ def test_masked_mode_removes_the_neighbour():
     pos = world.starts
     images = {}
     for mode in ("invisible", "visible", "masked"):
-        cfg = dataclasses.replace(CFG, drone_visibility=mode, drone_radius=0.3)
+        cfg = dataclasses.replace(CFG, drone_visibility=mode)
         state = dp.init(PARAMS, cfg, world, jax.random.PRNGKey(0))
-        images[mode] = np.asarray(dp.depth_images(cfg, world, state, pos)[0])
+        images[mode] = np.asarray(dp.depth_images(cfg, world, state, pos, physics=RADIUS_03)[0])
     assert np.all(np.isinf(images["invisible"]))
     seen = np.isfinite(images["visible"])
     assert seen.any()
@@ -114,9 +116,9 @@ def test_masked_mode_removes_the_neighbour():
 def test_masked_mode_keeps_the_obstacle_around_the_neighbour():
     starts = [[0.0, 0.0, 2.0], [1.5, 0.0, 2.0]]
     world = make([wall_box(x=4.0, half_width=3.0), far_box()], starts, [10.0, 0.0, 2.0])
-    cfg_m = dataclasses.replace(CFG, drone_visibility="masked", drone_radius=0.3)
+    cfg_m = dataclasses.replace(CFG, drone_visibility="masked")
     state = dp.init(PARAMS, cfg_m, world, jax.random.PRNGKey(0))
-    masked = np.asarray(dp.depth_images(cfg_m, world, state, world.starts)[0])
+    masked = np.asarray(dp.depth_images(cfg_m, world, state, world.starts, physics=RADIUS_03)[0])
     clean = np.asarray(dp.depth_images(CFG, world, state, world.starts)[0])
     hidden = np.isinf(masked) & np.isfinite(clean)
     assert 0 < hidden.sum() < 0.2 * hidden.size  # only the pixels behind the neighbour

@@ -12,6 +12,7 @@ import pytest
 from goflock_jax import cli, experiment, replay, video
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params
+from goflock_jax.physics import make_physics
 from goflock_jax.raycast_depth import Camera
 
 pytest.importorskip("imageio_ffmpeg")
@@ -25,9 +26,9 @@ TINY = ["--set", "t_max=4", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
         "--quiet"]  # fmt: skip
 DEPTH_CFG = Config(
     perception="depth", camera=Camera(width=16, height=12), map_shape=(24, 24, 8),
-    grid_shape=(48, 32, 12), t_max=2.0, n_neighbours=2, path_steps=24, pos_noise_std=0.2,
-    vel_noise_std=0.2,
+    grid_shape=(48, 32, 12), t_max=2.0, n_neighbours=2, path_steps=24,
 )  # fmt: skip
+DEPTH_PHYSICS = make_physics(pos_noise_std=0.2, vel_noise_std=0.2)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def depth_study(world_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("depth")
     study = experiment.Study(
         params=make_params(), cfg=DEPTH_CFG, scenario=None, world_files=(str(world_file),),
-        runs=2, chunk=2, seed=5,
+        runs=2, chunk=2, seed=5, physics=DEPTH_PHYSICS,
     )  # fmt: skip
     experiment.run_study(study, out, progress=False)
     return out
