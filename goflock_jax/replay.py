@@ -30,7 +30,7 @@ import numpy as np
 from goflock_jax import apf, experiment, extras, grid_astar, metrics, parallel, perception, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_params, validate_config, validate_params
-from goflock_jax.physics import make_physics
+from goflock_jax.physics import PHYSICS_DEFAULTS, make_physics
 from goflock_jax.raycast_depth import Camera
 from goflock_jax.types import World
 
@@ -73,6 +73,9 @@ def load_study(folder: str | Path) -> experiment.Study:
     if not path.exists():
         raise ValueError(f"{folder}: no study.json (is it the --out folder of a goflock run?)")
     data = json.loads(path.read_text())
+    # a study.json written while the physical model was part of Config holds it there
+    physics = {k: data["config"].pop(k) for k in PHYSICS_DEFAULTS if k in data["config"]}
+    physics.update(data.get("physics", {}))
     files = []
     for f in data["world_files"]:
         candidates = [Path(f), folder / Path(f).name]
@@ -89,7 +92,7 @@ def load_study(folder: str | Path) -> experiment.Study:
         n_agents=data["n_agents"],
         runs=data["runs"],
         seed=data["seed"],
-        physics=make_physics(**data.get("physics", {})),
+        physics=make_physics(**physics),
     )
 
 

@@ -204,3 +204,11 @@ def test_study_records_physics(tmp_path):
     assert study["physics"]["max_accel"] == 4.5
     assert "max_accel" not in json.dumps(study["config"])
     assert isinstance(Physics(**study["physics"]), Physics)
+    from goflock_jax import replay
+
+    assert float(replay.load_study(out).physics.max_accel) == 4.5
+    # a study.json of the time the physical model was part of Config
+    study["config"].update(study.pop("physics"))
+    (out / "study.json").write_text(json.dumps(study))
+    again = replay.load_study(out)
+    assert float(again.physics.max_accel) == 4.5 and float(again.physics.drone_radius) == 0.15
