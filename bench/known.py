@@ -61,6 +61,7 @@ from goflock_jax import apf, parallel, perception, sim  # noqa: E402
 from goflock_jax import world as world_lib  # noqa: E402
 from goflock_jax.dynamics import point_mass_step  # noqa: E402
 from goflock_jax.params import Config, make_params  # noqa: E402
+from goflock_jax.physics import PHYSICS_DEFAULTS as PHYSICS  # noqa: E402
 
 N_AGENTS = 9
 
@@ -129,7 +130,9 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
             cmd = apf.flock_velocities(
                 params, cfg.controller, cfg.n_neighbours, p, v, pc, w.goal, cfg=cfg
             )
-            p, v = point_mass_step(p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel)
+            p, v = point_mass_step(
+                p, v, cmd, cfg.dt, PHYSICS["vel_time_constant"], PHYSICS["max_accel"]
+            )
             d = sim.min_pairwise_distance(p) + sim.min_obstacle_distance(w, p)
             return (p, v), d
 
@@ -182,7 +185,7 @@ def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> d
                     params, cfg.controller, cfg.n_neighbours, p, v, pc, g, cfg=cfg
                 )
                 return point_mass_step(
-                    p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel
+                    p, v, cmd, cfg.dt, PHYSICS["vel_time_constant"], PHYSICS["max_accel"]
                 ), None
 
             (p, v), _ = jax.lax.scan(tick, (p, jnp.zeros_like(p)), None, length=n_ticks)

@@ -76,6 +76,7 @@ from goflock_jax import raycast_depth as rd  # noqa: E402
 from goflock_jax import world as world_lib  # noqa: E402
 from goflock_jax.dynamics import point_mass_step  # noqa: E402
 from goflock_jax.params import Config, make_params  # noqa: E402
+from goflock_jax.physics import PHYSICS_DEFAULTS as PHYSICS  # noqa: E402
 
 N_AGENTS = 9
 
@@ -204,7 +205,9 @@ def bench_stages(scenario, batch):
             def tick(c, _):
                 p, v = c
                 cmd = apf.flock_velocities(params, "goflock", cfg.n_neighbours, p, v, pc, w.goal)
-                p, v = point_mass_step(p, v, cmd, cfg.dt, cfg.vel_time_constant, cfg.max_accel)
+                p, v = point_mass_step(
+                    p, v, cmd, cfg.dt, PHYSICS["vel_time_constant"], PHYSICS["max_accel"]
+                )
                 return (p, v), sim.min_obstacle_distance(w, p) + sim.min_pairwise_distance(p)
 
             return jax.lax.scan(tick, (pos, vel), None, length=cfg.perception_period)
@@ -508,10 +511,10 @@ class NumpyPipeline:
     def perceive(self, i):
         cfg, cell, p = self.cfg, self.cell, self.pos[i]
         v, w1p = self.vel[i], self.w1[i]
-        fast = np.sum(v[:2] ** 2) > cfg.heading_min_speed**2
+        fast = np.sum(v[:2] ** 2) > PHYSICS["heading_min_speed"] ** 2
         dd = v[:2] if fast else (w1p[:2] - p[:2])
         err = np.mod(np.arctan2(dd[1], dd[0]) - self.yaw[i] + np.pi, 2 * np.pi) - np.pi
-        self.yaw[i] = np.mod(self.yaw[i] + cfg.heading_gain * err + np.pi, 2 * np.pi) - np.pi
+        self.yaw[i] = np.mod(self.yaw[i] + PHYSICS["heading_gain"] * err + np.pi, 2 * np.pi) - np.pi
         cy, sy = np.cos(self.yaw[i]), np.sin(self.yaw[i])
         rot = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]])
         here = np.floor((p - self.origin[i]) / cell).astype(int) - self.centre
@@ -579,8 +582,8 @@ class NumpyPipeline:
             for _ in range(cfg.perception_period):
                 cmds = np.stack([self.command(i, pcs[i]) for i in range(len(self.pos))])
                 for i in range(len(self.pos)):  # point mass, one drone at a time
-                    a = (cmds[i] - self.vel[i]) / cfg.vel_time_constant
-                    a *= min(1.0, cfg.max_accel / max(np.linalg.norm(a), 1e-12))
+                    a = (cmds[i] - self.vel[i]) / PHYSICS["vel_time_constant"]
+                    a *= min(1.0, PHYSICS["max_accel"] / max(np.linalg.norm(a), 1e-12))
                     nv = self.vel[i] + a * cfg.dt
                     self.pos[i] = self.pos[i] + 0.5 * (self.vel[i] + nv) * cfg.dt
                     self.vel[i] = nv
