@@ -197,11 +197,14 @@ def test_study_records_physics(tmp_path):
     world = tmp_path / "w.json"
     world_lib.save_world(small_world(0.3), world)
     out = tmp_path / "s"
+    toml = tmp_path / "study.toml"
+    toml.write_text("[physics]\nmax_accel = 4.5\n\n[config]\nt_max = 1.0\n")
     assert cli.main(["run", "--world", str(world), "--runs", "1", "--quiet", "--devices", "1",
-                     "--set", "t_max=1", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
-                     "--set", "max_accel=4.5", "--out", str(out)]) == 0  # fmt: skip
+                     "--config", str(toml), "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
+                     "--set", "vel_noise_std=0.25", "--out", str(out)]) == 0  # fmt: skip
     study = json.loads((out / "study.json").read_text())
-    assert study["physics"]["max_accel"] == 4.5
+    assert study["physics"]["max_accel"] == 4.5 and study["physics"]["vel_noise_std"] == 0.25
+    assert study["config"]["t_max"] == 1.0
     assert "max_accel" not in json.dumps(study["config"])
     assert isinstance(Physics(**study["physics"]), Physics)
     from goflock_jax import replay
@@ -212,3 +215,5 @@ def test_study_records_physics(tmp_path):
     (out / "study.json").write_text(json.dumps(study))
     again = replay.load_study(out)
     assert float(again.physics.max_accel) == 4.5 and float(again.physics.drone_radius) == 0.15
+    with pytest.raises(ValueError, match="unknown field 'drone_mass'"):
+        cli.study_from_args(cli.build_parser().parse_args(["run", "--set", "drone_mass=1"]))
