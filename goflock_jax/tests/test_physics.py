@@ -214,6 +214,8 @@ def test_study_records_physics(tmp_path):
     study["config"].update(study.pop("physics"))
     (out / "study.json").write_text(json.dumps(study))
     again = replay.load_study(out)
-    assert float(again.physics.max_accel) == 4.5 and float(again.physics.drone_radius) == 0.15
+    assert float(again.physics.max_accel) == 4.5 and float(
+        again.physics.drone_radius
+    ) == np.float32(0.15)
     with pytest.raises(ValueError, match="unknown field 'drone_mass'"):
         cli.study_from_args(cli.build_parser().parse_args(["run", "--set", "drone_mass=1"]))
