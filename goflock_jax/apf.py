@@ -229,6 +229,8 @@ class AgentView:
     goal        f32[3]      common goal g
     cfg         Config      static run configuration, for laws with constants (None in
                             hand-built views: such laws then use Config's defaults)
+    physics     Physics     traced physical model, for laws with physical constants (None in
+                            hand-built views: the defaults)
     """
 
     i: jax.Array
@@ -238,6 +240,7 @@ class AgentView:
     neighbours: jax.Array
     goal: jax.Array
     cfg: object = dataclasses.field(default=None, metadata=dict(static=True))
+    physics: object = None
 
     @property
     def own(self) -> Percept:
@@ -247,6 +250,13 @@ class AgentView:
 def view_config(view: AgentView) -> Config:
     """A view's Config (Config's defaults for hand-built views without one)."""
     return Config() if view.cfg is None else view.cfg
+
+
+def view_physics(view: AgentView):
+    """A view's Physics (the defaults for hand-built views without one)."""
+    from goflock_jax.physics import default_physics
+
+    return default_physics() if view.physics is None else view.physics
 
 
 def view_temperature(view: AgentView) -> float:

@@ -28,14 +28,14 @@ CONTROLLER_FUNCTIONS = {
 
 def flock_velocities(
     params: Params, controller: str, n_neighbours: int, pos: jax.Array, vel: jax.Array,
-    percepts: Percept, goal: jax.Array, cfg=None,
+    percepts: Percept, goal: jax.Array, cfg=None, physics=None,
 ) -> jax.Array:  # fmt: skip
     """Velocity commands f32[M,3] for every agent from believed pos/vel f32[M,3]; cfg (static
-    Config) reaches the laws through ``AgentView.cfg``."""
+    Config) and physics (traced Physics) reach the laws through ``AgentView``."""
     law = CONTROLLER_FUNCTIONS[controller]
 
     def one(i):
         nbrs = apf.nearest_neighbours(pos, i, n_neighbours)
-        return law(params, apf.AgentView(i, pos, vel, percepts, nbrs, goal, cfg))
+        return law(params, apf.AgentView(i, pos, vel, percepts, nbrs, goal, cfg, physics))
 
     return jax.vmap(one)(jnp.arange(pos.shape[0]))

@@ -290,7 +290,7 @@ class Validator:
         obj = settings.objective
         self._fn = jax.jit(
             lambda p, b: tune_objective.batch_objective(
-                p, cfg_exact, obj, b.worlds, b.keys, b.maps, "while"
+                p, cfg_exact, obj, b.worlds, b.keys, b.maps, "while", b.physics
             )
         )
 
@@ -488,7 +488,7 @@ def evaluate_objective(
     scen = build_scenarios(first, cfg, settings.scenario, n, seed, settings.n_agents)
     fn = jax.jit(
         lambda p, b: tune_objective.scenario_losses(
-            p, cfg, settings.objective, b.worlds, b.keys, b.maps, form="while"
+            p, cfg, settings.objective, b.worlds, b.keys, b.maps, "while", b.physics
         )
     )
     out = {}
@@ -618,7 +618,7 @@ def grad_memory(n_scenarios: int = 64, t_max: float = 20.0, scenario: str = "pil
     def loss(z):
         p = space.to_params(z, params)
         return tune_objective.batch_objective(
-            p, cfg, s.objective, scen.worlds, scen.keys, scen.maps
+            p, cfg, s.objective, scen.worlds, scen.keys, scen.maps, physics=scen.physics
         ).total
 
     z = space.from_params(params)

@@ -91,7 +91,9 @@ def smoothed_from_losses(u, up, down, sigma: float) -> jax.Array:
     return jnp.mean(u * ((up - down) / (2.0 * sigma))[:, None], axis=0)
 
 
-def truncated_rollout_scan(params, cfg, world, key, perception_state, truncate_s: float):
+def truncated_rollout_scan(
+    params, cfg, world, key, perception_state, truncate_s: float, physics=None
+):
     """`sim.rollout_scan` whose gradient flows through the last ``truncate_s`` seconds only:
     the periods before see stop_gradient(params), so the state entering the last periods is a
     constant of the gains (truncated backpropagation). Forward values equal rollout_scan's."""
@@ -100,7 +102,7 @@ def truncated_rollout_scan(params, cfg, world, key, perception_state, truncate_s
     n_periods = sim._n_periods(cfg)
     first = n_periods - max(1, round(truncate_s * cfg.perception_hz))
     frozen = jax.lax.stop_gradient(params)
-    carry0 = sim._initial_carry(params, cfg, world, key, perception_state)
+    carry0 = sim._initial_carry(params, cfg, world, key, perception_state, physics)
     pstate = carry0.perception
 
     @jax.checkpoint
@@ -108,7 +110,7 @@ def truncated_rollout_scan(params, cfg, world, key, perception_state, truncate_s
         live = k >= first
         p = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), params, frozen)
         carry = replace(carry, perception=pstate)
-        carry, record = sim._period(p, cfg, world, key, k, carry)
+        carry, record = sim._period(p, cfg, world, key, k, carry, physics=physics)
         return replace(carry, perception=None), record
 
     carry0 = replace(carry0, perception=None)
@@ -122,20 +124,20 @@ def per_scenario_grads(z, base: Params, batch: ScenarioSet, cfg, objective, spac
     """(LossTerms f32[B], d total_b / d z f32[B,n]): each scenario's pathwise gradient (their
     mean is the pathwise gradient of the batch mean); truncated when truncate_s is given."""
 
-    def one(w, k, mp):
+    def one(w, k, mp, ph):
         def loss(z):
             params = space.to_params(z, base)
             if truncate_s is None:
-                traj = rollout_scan(params, cfg, w, k, mp)
+                traj = rollout_scan(params, cfg, w, k, mp, physics=ph)
             else:
-                traj = truncated_rollout_scan(params, cfg, w, k, mp, truncate_s)
+                traj = truncated_rollout_scan(params, cfg, w, k, mp, truncate_s, physics=ph)
             terms = trajectory_loss(objective, w, traj)
             return terms.total, terms
 
         (_, terms), g = jax.value_and_grad(loss, has_aux=True)(z)
         return terms, g
 
-    return jax.vmap(one)(batch.worlds, batch.keys, batch.maps)
+    return jax.vmap(one)(batch.worlds, batch.keys, batch.maps, batch.physics)
 
 
 def combine_pathwise(grads: jax.Array, name: str, trim: float = 0.125) -> jax.Array:

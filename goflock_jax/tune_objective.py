@@ -150,9 +150,11 @@ def trajectory_loss(objective: Objective, world: World, traj: Trajectory) -> Los
 
 
 def scenario_losses(
-    params: Params, cfg: Config, objective: Objective, worlds: World, keys, maps, form="scan"
-) -> LossTerms:
-    """Per-scenario LossTerms (leaves f32[B]) of a batch: worlds/keys/maps stacked on axis 0.
+    params: Params, cfg: Config, objective: Objective, worlds: World, keys, maps, form="scan",
+    physics=None,
+) -> LossTerms:  # fmt: skip
+    """Per-scenario LossTerms (leaves f32[B]) of a batch: worlds/keys/maps (and physics, leaves
+    f32[B], or None for the defaults) stacked on axis 0.
 
     form "scan": `rollout_scan` (differentiable; smooth when cfg.smooth_temperature > 0);
     "while": `rollout` (forward only, stops when every scenario has ended).
@@ -163,15 +165,17 @@ def scenario_losses(
     check_params(params, cfg)
     run = {"scan": rollout_scan, "while": rollout}[form]
 
-    def one(w, k, mp):
-        return trajectory_loss(objective, w, run(params, cfg, w, k, mp))
+    def one(w, k, mp, ph):
+        return trajectory_loss(objective, w, run(params, cfg, w, k, mp, physics=ph))
 
-    return jax.vmap(one)(worlds, keys, maps)
+    return jax.vmap(one)(worlds, keys, maps, physics)
 
 
-def batch_objective(params, cfg, objective, worlds, keys, maps, form="scan") -> LossTerms:
+def batch_objective(
+    params, cfg, objective, worlds, keys, maps, form="scan", physics=None
+) -> LossTerms:
     """Mean over the batch of `scenario_losses` (leaves f32[])."""
-    terms = scenario_losses(params, cfg, objective, worlds, keys, maps, form)
+    terms = scenario_losses(params, cfg, objective, worlds, keys, maps, form, physics)
     return jax.tree_util.tree_map(jnp.mean, terms)
 
 
@@ -230,11 +234,13 @@ def check_tuned(tuned) -> tuple[str, ...]:
 
 @pytree_dataclass
 class ScenarioSet:
-    """A batch of scenarios with their noise keys and precomputed known maps (axis 0 = B)."""
+    """A batch of scenarios with their noise keys, precomputed known maps and physical models
+    (axis 0 = B; physics None: the defaults)."""
 
     worlds: World
     keys: jax.Array
     maps: object
+    physics: object = None
 
     @property
     def size(self) -> int:
@@ -253,7 +259,9 @@ def objective_and_grad(z, base: Params, batch: ScenarioSet, cfg, objective, spac
 
     def loss_fn(z):
         params = space.to_params(z, base)
-        terms = batch_objective(params, cfg, objective, batch.worlds, batch.keys, batch.maps)
+        terms = batch_objective(
+            params, cfg, objective, batch.worlds, batch.keys, batch.maps, physics=batch.physics
+        )
         return terms.total, terms
 
     return jax.value_and_grad(loss_fn, has_aux=True)(z)
@@ -267,7 +275,7 @@ def population_objective(zs, base: Params, batch: ScenarioSet, cfg, objective, s
     def member(z):
         params = space.to_params(z, base)
         return batch_objective(
-            params, cfg, objective, batch.worlds, batch.keys, batch.maps, form="while"
+            params, cfg, objective, batch.worlds, batch.keys, batch.maps, "while", batch.physics
         )
 
     return jax.vmap(member)(zs)

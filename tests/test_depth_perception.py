@@ -12,12 +12,15 @@ import pytest
 from goflock_jax import depth_perception, geometry, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import validate_config
+from goflock_jax.physics import make_physics
 
 from helpers import DEPTH_CFG as CFG
 from helpers import DEPTH_PARAMS as PARAMS
 from helpers import DEPTH_STARTS as STARTS
 from helpers import depth_world as make
 from helpers import far_box, wall_box
+
+RADIUS_03 = make_physics(drone_radius=0.3)
 
 
 @jax.jit
@@ -80,9 +83,11 @@ def test_masked_mode_removes_the_neighbour():
     pos = world.starts
     images = {}
     for mode in ("invisible", "visible", "masked"):
-        cfg = dataclasses.replace(CFG, drone_visibility=mode, drone_radius=0.3)
+        cfg = dataclasses.replace(CFG, drone_visibility=mode)
         state = depth_perception.init(PARAMS, cfg, world, jax.random.PRNGKey(0))
-        images[mode] = np.asarray(depth_perception.depth_images(cfg, world, state, pos)[0])
+        images[mode] = np.asarray(
+            depth_perception.depth_images(cfg, world, state, pos, physics=RADIUS_03)[0]
+        )
     assert np.all(np.isinf(images["invisible"]))
     seen = np.isfinite(images["visible"])
     assert seen.any()
@@ -93,9 +98,11 @@ def test_masked_mode_removes_the_neighbour():
 def test_masked_mode_keeps_the_obstacle_around_the_neighbour():
     starts = [[0.0, 0.0, 2.0], [1.5, 0.0, 2.0]]
     world = make([wall_box(x=4.0, half_width=3.0), far_box()], starts, [10.0, 0.0, 2.0])
-    cfg_m = dataclasses.replace(CFG, drone_visibility="masked", drone_radius=0.3)
+    cfg_m = dataclasses.replace(CFG, drone_visibility="masked")
     state = depth_perception.init(PARAMS, cfg_m, world, jax.random.PRNGKey(0))
-    masked = np.asarray(depth_perception.depth_images(cfg_m, world, state, world.starts)[0])
+    masked = np.asarray(
+        depth_perception.depth_images(cfg_m, world, state, world.starts, physics=RADIUS_03)[0]
+    )
     clean = np.asarray(depth_perception.depth_images(CFG, world, state, world.starts)[0])
     hidden = np.isinf(masked) & np.isfinite(clean)
     assert 0 < hidden.sum() < 0.2 * hidden.size  # only the pixels behind the neighbour

@@ -16,6 +16,7 @@ import pytest
 from goflock_jax import cli, tune, tune_estimators, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, load_params, make_params, validate_params
+from goflock_jax.physics import broadcast_physics, make_physics
 from goflock_jax.types import Trajectory
 
 # One perception period (perception_hz = 1 over a 1 s horizon): the Percept is computed once
@@ -28,8 +29,9 @@ from goflock_jax.types import Trajectory
 # differences by ~30 % (the other six gains agreed within 0.2 %), see docs/tuning.md.
 CFG = Config(
     grid_cell=1.0, grid_shape=(24, 16, 6), path_steps=16, n_neighbours=2, perception_hz=1.0,
-    t_max=1.0, collision_response="pass", smooth_temperature=0.25, max_accel=1000.0,
+    t_max=1.0, collision_response="pass", smooth_temperature=0.25,
 )  # fmt: skip
+PHYSICS = make_physics(max_accel=1000.0)
 OBJ = tune_objective.Objective(obstacle_margin=1.5, agent_margin=1.5)
 SPACE = tune_objective.GainSpace(tune_objective.TUNABLE)
 BASE = make_params(phi_max=3.0)
@@ -48,7 +50,8 @@ def wall_world():
 def scenarios():
     worlds = world_lib.stack_worlds([wall_world()])
     keys = jax.random.PRNGKey(0)[None]
-    return tune_objective.ScenarioSet(worlds, keys, tune.precompute_maps(BASE, CFG, worlds, keys))
+    maps = tune.precompute_maps(BASE, CFG, worlds, keys)
+    return tune_objective.ScenarioSet(worlds, keys, maps, broadcast_physics(PHYSICS, keys.shape[0]))
 
 
 def value_and_grad(z, batch):
@@ -220,7 +223,14 @@ def test_tuning_keeps_the_best_validated_gains(scenarios):
     assert result.best_step == curve[best]["step"]
     # the returned gains reproduce the best validated figure (reference: a fresh evaluation)
     terms = tune_objective.batch_objective(
-        result.params, cfg, OBJ, scenarios.worlds, scenarios.keys, scenarios.maps, "while"
+        result.params,
+        cfg,
+        OBJ,
+        scenarios.worlds,
+        scenarios.keys,
+        scenarios.maps,
+        "while",
+        scenarios.physics,
     )
     assert float(terms.total) == pytest.approx(curve[best]["total"], rel=1e-6)
     running = [r["best_val"] for r in result.log]

@@ -36,6 +36,7 @@ from goflock_jax.params import (
     params_to_dict,
     validate_config,
 )
+from goflock_jax.physics import make_physics, validate_physics
 
 KIND = {str: "a string", int: "an integer", list: "a list", dict: "a table"}
 DEFAULT_CHUNK = 16  # scenarios per compiled batch (at most a cell's runs)
@@ -153,11 +154,14 @@ def _build_cell(
             raise ValueError(f"--controllers {','.join(controllers)}: this cell runs {chosen}")
         chosen = tuple(controllers)
     try:
-        param_over, cfg_over = _split_settings(_flatten_settings(spec.get("settings", {})))
+        param_over, physics_over, cfg_over = _split_settings(
+            _flatten_settings(spec.get("settings", {}))
+        )
     except ValueError as err:
         raise ValueError(f"{where}: settings: {err}") from None
-    user_params, user_cfg = user
+    user_params, user_physics, user_cfg = user
     param_over.update(user_params)
+    physics_over.update(user_physics)
     cfg_over.update(user_cfg)
     if scenario is not None:
         cfg_over.setdefault("grid_shape", scenarios.SCENARIO_GRID[scenario])
@@ -177,15 +181,17 @@ def _build_cell(
         gains = params_to_dict(load_params(base / spec["gains"])) if "gains" in spec else {}
         params = make_params(**{**gains, **param_over})
         cfg = dataclasses.replace(Config(), **cfg_over)
+        physics = make_physics(**physics_over)
         for c in chosen:
             validate_config(dataclasses.replace(cfg, controller=c), n_agents=agents)
         check_delta(params, cfg)
+        validate_physics(physics, cfg)
     except (ValueError, TypeError) as err:
         raise ValueError(f"{where}: {err}") from None
     chunk = top.get("chunk", DEFAULT_CHUNK)
     return Study(
-        params=params, cfg=cfg, controllers=chosen, scenario=scenario, world_files=world_files,
-        n_agents=agents, runs=n_runs, seed=seed,
+        params=params, cfg=cfg, physics=physics, controllers=chosen, scenario=scenario,
+        world_files=world_files, n_agents=agents, runs=n_runs, seed=seed,
         chunk=max(1, min(chunk, n_runs * max(1, len(world_files)))),
     )  # fmt: skip
 
