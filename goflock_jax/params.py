@@ -31,18 +31,97 @@ KERNELS = ("auto", "native", "xla")
 
 
 @dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The known-map planner's grid and loops (goflock_jax.grid_astar, occupancy).
+
+    grid_cell           planner voxel edge (m); also the depth maps' voxel edge
+    grid_shape          planner grid (X, Y, Z) cells; the known map covers the world's bounds
+    wavefront_rounds    cap on wavefront sweep rounds (flagged when hit)
+    path_steps          cells followed down the distance field when choosing w1
+    segment_samples     samples along agent→w1 when locating w3
+    inflate_max_cells   static bound of the traced inflation radius δ (cells)
+    warm_start          start the wavefront from the last field when that stays exact
+    """
+
+    grid_cell: float = 0.5
+    grid_shape: tuple[int, int, int] = (112, 64, 12)
+    wavefront_rounds: int = 24
+    path_steps: int = 64
+    segment_samples: int = 32
+    inflate_max_cells: int = 2
+    warm_start: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthConfig:
+    """Depth perception's per-drone voxel map (goflock_jax.depth_perception).
+
+    map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone
+    drone_visibility    other drones in the image: invisible | visible | masked
+    heading             camera yaw rule: velocity (smoothed, toward w1 when slow) | goal
+    recenter_margin     the window moves when the drone is more cells than this off centre
+    """
+
+    map_shape: tuple[int, int, int] = (40, 40, 16)
+    drone_visibility: str = "invisible"
+    heading: str = "velocity"
+    recenter_margin: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The reference controllers (goflock_jax.controllers).
+
+    baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
+                        direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
+                        eq. 5 dropped with w3/w4, and every baseline flight collides)
+    """
+
+    baseline_eq5: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class ReadingsConfig:
+    """Readings of choices the paper leaves open (see apf.py and scenarios.py).
+
+    eq5_gate            eq. 5 is on while |p_{i-w2}| < σs (obstacle, the text) | while
+                        min(|p_{w4-w3}|, |p_{i-w2}|) < σs (either)
+    eq5_sides           eq. 5 removes the whole component along p̂(w4-w3) (both, the
+                        equation) | only the part pointing toward the obstacle (obstacle-ward)
+    eq1_scaling         eq. 1's scaling to φmax: norm clamp (norm) | per-axis clip (axis)
+    start_formation     generated scenarios' start: planar 3x3-style lattice (planar) | a 3D
+                        body-centred-cubic cluster (cluster3d), see scenarios.start_cluster
+    pillars_layout      Experiment 2's field: random (Poisson-disk, scenarios.pillars) | lattice
+                        (the earlier jittered hexagonal lattice)
+    """
+
+    eq5_gate: str = "obstacle"
+    eq5_sides: str = "both"
+    eq1_scaling: str = "norm"
+    start_formation: str = "planar"
+    pillars_layout: str = "random"
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """Static configuration: counts, shapes, rates and variant names (hashable; changing a
-    field recompiles). The continuous physical and sensor constants (time constant,
-    acceleration and yaw-rate limits, noise levels, drone radius, heading and siphon gains)
-    are the traced `goflock_jax.physics.Physics`; docs/config.md lists every field.
+    field recompiles), grouped by what they are. The continuous physical and sensor constants
+    (time constant, acceleration and yaw-rate limits, noise levels, drone radius, heading and
+    siphon gains) are the traced `goflock_jax.physics.Physics`; docs/config.md lists every
+    field. Build and change it with `make_config` / `with_settings`, which take dotted names
+    (``planner.grid_shape``) and bare field names of the groups (``grid_shape``).
 
     n_neighbours        |N^nbr|, neighbours each agent reacts to (paper: 3)
     controller          velocity-command law, one of CONTROLLERS
     perception          where the Percept comes from, one of PERCEPTIONS
     dynamics            drone model, one of DYNAMICS
+    kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
+                        auto (native where they load on the CPU backend, else xla); the same
+                        numbers either way; a study or tuning run resolves it once
+                        (native.resolve, recorded in study.json)
     nav_hz              navigation (APF + dynamics) rate (paper: 30 Hz)
     perception_hz       Percept refresh rate (paper: 5 Hz); must divide nav_hz
+    physics_hz          quadrotor/mjx: physics and inner-controller rate; nav_hz must divide it
     t_max               episode time limit (s)
     goal_radius         an agent has arrived within this distance of g (paper: 3 m)
     collision_radius    an obstacle or another drone's centre within this distance of a drone's
@@ -53,81 +132,39 @@ class Config:
                         is a sphere of Physics.drone_radius that cannot enter an obstacle and
                         slides along its surface: goflock_jax.contact, MuJoCo contacts under
                         mjx; a touch is a collision, so drone_radius < collision_radius)
-    grid_cell           planner voxel edge (m)
-    grid_shape          planner grid (X, Y, Z) cells; the known map covers the world's bounds
-    wavefront_rounds    cap on wavefront sweep rounds (flagged when hit)
-    path_steps          cells followed down the distance field when choosing w1
-    segment_samples     samples along agent→w1 when locating w3
-    physics_hz          quadrotor/mjx: physics and inner-controller rate; nav_hz must divide it
-    smooth_temperature  APF smooth-surrogate temperature (0 = the paper's exact form; >0 only
-                        while tuning, see apf.py)
     scenario_loop       how a batch of scenarios is evaluated: vmap (all at once, best for the
                         light known-map pipeline) | map (one after another: each scenario's
                         voxel maps stay in cache and it stops when it ends, 1.1-1.5x faster
                         for depth) | auto (map for depth perception on the CPU, else vmap;
                         vmap on a GPU/TPU). Results are the same bit for bit.
-    depth perception (goflock_jax.depth_perception; voxel edge = grid_cell):
+    smooth_temperature  APF smooth-surrogate temperature (0 = the paper's exact form; >0 only
+                        while tuning, see apf.py)
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
-    map_shape           each drone's voxel window (X, Y, Z) cells, recentred on the drone
-    drone_visibility    other drones in the image: invisible | visible | masked
-    heading             camera yaw rule: velocity (smoothed, toward w1 when slow) | goal
-    recenter_margin     the window moves when the drone is more cells than this off centre
-    warm_start          start the wavefront from the last field when that stays exact
-    inflate_max_cells   static bound of the traced inflation radius δ (cells)
-    baseline_eq5        baseline/mcguire: apply eq. 5 along p̂(i-w2), the only obstacle
-                        direction left without w3/w4 ("the baseline follows eqs. 1-5"; off:
-                        eq. 5 dropped with w3/w4, and every baseline flight collides)
-    readings of choices the paper leaves open (see apf.py and scenarios.py):
-    eq5_gate            eq. 5 is on while |p_{i-w2}| < σs (obstacle, the text) | while
-                        min(|p_{w4-w3}|, |p_{i-w2}|) < σs (either)
-    eq5_sides           eq. 5 removes the whole component along p̂(w4-w3) (both, the
-                        equation) | only the part pointing toward the obstacle (obstacle-ward)
-    eq1_scaling         eq. 1's scaling to φmax: norm clamp (norm) | per-axis clip (axis)
-    start_formation     generated scenarios' start: planar 3x3-style lattice (planar) | a 3D
-                        body-centred-cubic cluster (cluster3d), see scenarios.start_cluster
-    pillars_layout      Experiment 2's field: random (Poisson-disk, scenarios.pillars) | lattice
-                        (the earlier jittered hexagonal lattice)
-    kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
-                        auto (native where they load on the CPU backend, else xla); the same
-                        numbers either way; a study or tuning run resolves it once
-                        (native.resolve, recorded in study.json)
+    planner             PlannerConfig: the planner's grid and loops
+    depth               DepthConfig: depth perception's voxel maps
+    baselines           BaselineConfig: the reference controllers
+    readings            ReadingsConfig: readings of choices the paper leaves open
     """
 
     n_neighbours: int = 3
     controller: str = "goflock"
     perception: str = "known"
     dynamics: str = "point"
+    kernels: str = "auto"
     nav_hz: float = 30.0
     perception_hz: float = 5.0
+    physics_hz: float = 300.0
     t_max: float = 90.0
     goal_radius: float = 3.0
     collision_radius: float = 0.30
     collision_response: str = "stop"
-    grid_cell: float = 0.5
-    grid_shape: tuple[int, int, int] = (112, 64, 12)
-    wavefront_rounds: int = 24
-    path_steps: int = 64
-    segment_samples: int = 32
-    physics_hz: float = 300.0
-    smooth_temperature: float = 0.0
     scenario_loop: str = "auto"
-    # depth perception
+    smooth_temperature: float = 0.0
     camera: Camera = Camera()
-    map_shape: tuple[int, int, int] = (40, 40, 16)
-    drone_visibility: str = "invisible"
-    heading: str = "velocity"
-    recenter_margin: int = 4
-    warm_start: bool = True
-    inflate_max_cells: int = 2
-    # baseline controllers (see goflock_jax.controllers)
-    baseline_eq5: bool = True
-    # readings of choices the paper leaves open
-    eq5_gate: str = "obstacle"
-    eq5_sides: str = "both"
-    eq1_scaling: str = "norm"
-    start_formation: str = "planar"
-    pillars_layout: str = "random"
-    kernels: str = "auto"
+    planner: PlannerConfig = PlannerConfig()
+    depth: DepthConfig = DepthConfig()
+    baselines: BaselineConfig = BaselineConfig()
+    readings: ReadingsConfig = ReadingsConfig()
 
     @property
     def dt(self) -> float:
@@ -141,6 +178,15 @@ class Config:
     @property
     def n_ticks(self) -> int:
         return int(math.ceil(self.t_max * self.nav_hz))
+
+
+# Config's groups of settings, by field name. A bare name given to make_config/with_settings
+# resolves to its group when exactly one group has it (the camera keeps its dotted names).
+CONFIG_GROUPS = {
+    "camera": Camera, "planner": PlannerConfig, "depth": DepthConfig,
+    "baselines": BaselineConfig, "readings": ReadingsConfig,
+}  # fmt: skip
+_BARE_GROUPS = ("planner", "depth", "baselines", "readings")
 
 
 # Removed Config fields → what replaces them (Config(...), dataclasses.replace and --set say so).
@@ -162,10 +208,12 @@ def physics_field_message(name: str) -> str:
 
 @functools.wraps(_generated_config_init)
 def _config_init(self, *args, **kwargs):
-    for name in REMOVED_CONFIG_FIELDS.keys() & kwargs.keys():
-        raise ValueError(REMOVED_CONFIG_FIELDS[name])
-    for name in PHYSICS_DEFAULTS.keys() & kwargs.keys():
-        raise ValueError(physics_field_message(name))
+    for name in kwargs.keys() - {f.name for f in dataclasses.fields(Config)}:
+        group, field = resolve_config_name(name)  # raises for removed, Physics, unknown names
+        raise ValueError(
+            f"Config.{name} lives in Config.{group}.{field}: build with "
+            f"make_config({name}=...) or change with with_settings(cfg, {name}=...)"
+        )
     _generated_config_init(self, *args, **kwargs)
 
 
@@ -261,32 +309,52 @@ READING_CHOICES = {
 }
 
 
+def _setting(cfg: Config, name: str):
+    """Config's value of a canonical (possibly dotted) name."""
+    value = cfg
+    for part in name.split("."):
+        value = getattr(value, part)
+    return value
+
+
 def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
-    """Raise ``ValueError`` naming the first invalid Config field."""
+    """Raise ``ValueError`` naming the first invalid Config field (dotted for the groups)."""
     for name, choices in _CONFIG_CHOICES.items():
         if getattr(cfg, name) not in choices:
             raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
-    positive = ["nav_hz", "perception_hz", "t_max", "goal_radius", "grid_cell", "physics_hz"]
-    for name in positive:
-        value = getattr(cfg, name)
+    positive = ["nav_hz", "perception_hz", "t_max", "goal_radius", "planner.grid_cell"]
+    for name in positive + ["physics_hz"]:
+        value = _setting(cfg, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ValueError(f"Config.{name} = {value!r} must be a finite number in (0, inf)")
     for name in ["collision_radius", "smooth_temperature"]:
         value = getattr(cfg, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
             raise ValueError(f"Config.{name} = {value!r} must be a finite number in [0, inf)")
+    for group, expected in CONFIG_GROUPS.items():
+        if not isinstance(getattr(cfg, group), expected):
+            raise ValueError(
+                f"Config.{group} = {getattr(cfg, group)!r} must be a {expected.__name__}"
+            )
     # baseline controllers
-    if not isinstance(cfg.baseline_eq5, bool):
-        raise ValueError(f"Config.baseline_eq5 = {cfg.baseline_eq5!r} must be true or false")
+    if not isinstance(cfg.baselines.baseline_eq5, bool):
+        raise ValueError(
+            f"Config.baselines.baseline_eq5 = {cfg.baselines.baseline_eq5!r} must be true or false"
+        )
     for name, choices in READING_CHOICES.items():
-        if getattr(cfg, name) not in choices:
-            raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
+        if getattr(cfg.readings, name) not in choices:
+            raise ValueError(
+                f"Config.readings.{name} = {getattr(cfg.readings, name)!r}; "
+                f"allowed: {list(choices)}"
+            )
+    planner = cfg.planner
     for name in ["wavefront_rounds", "path_steps", "segment_samples"]:
-        value = getattr(cfg, name)
+        value = getattr(planner, name)
         if not (isinstance(value, int) and value >= 1):
-            raise ValueError(f"Config.{name} = {value!r} must be an integer in [1, inf)")
-    if len(cfg.grid_shape) != 3 or not all(isinstance(n, int) and n >= 2 for n in cfg.grid_shape):
-        raise ValueError(f"Config.grid_shape = {cfg.grid_shape!r} must be 3 integers >= 2")
+            raise ValueError(f"Config.planner.{name} = {value!r} must be an integer in [1, inf)")
+    shape = planner.grid_shape
+    if len(shape) != 3 or not all(isinstance(n, int) and n >= 2 for n in shape):
+        raise ValueError(f"Config.planner.grid_shape = {shape!r} must be 3 integers >= 2")
     ratio = cfg.nav_hz / cfg.perception_hz
     if cfg.perception_hz > cfg.nav_hz or abs(ratio - round(ratio)) > 1e-6:
         raise ValueError(
@@ -307,17 +375,20 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
             f"for {n_agents} agents (|N| < M)"
         )
     # depth perception
-    if not isinstance(cfg.camera, Camera):
-        raise ValueError(f"Config.camera = {cfg.camera!r} must be a raycast_depth.Camera")
-    if len(cfg.map_shape) != 3 or not all(isinstance(n, int) and n >= 4 for n in cfg.map_shape):
-        raise ValueError(f"Config.map_shape = {cfg.map_shape!r} must be 3 integers >= 4")
+    depth = cfg.depth
+    if len(depth.map_shape) != 3 or not all(
+        isinstance(n, int) and n >= 4 for n in depth.map_shape
+    ):
+        raise ValueError(f"Config.depth.map_shape = {depth.map_shape!r} must be 3 integers >= 4")
     for name, choices in (("drone_visibility", ("invisible", "visible", "masked")),
                           ("heading", ("velocity", "goal"))):  # fmt: skip
-        if getattr(cfg, name) not in choices:
-            raise ValueError(f"Config.{name} = {getattr(cfg, name)!r}; allowed: {list(choices)}")
+        if getattr(depth, name) not in choices:
+            raise ValueError(
+                f"Config.depth.{name} = {getattr(depth, name)!r}; allowed: {list(choices)}"
+            )
     # (drone_radius < collision_radius under contact: physics.validate_physics with the cfg)
-    for name in ("recenter_margin", "inflate_max_cells"):
-        value = getattr(cfg, name)
+    for name in ("depth.recenter_margin", "planner.inflate_max_cells"):
+        value = _setting(cfg, name)
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
             raise ValueError(f"Config.{name} = {value!r} must be an integer in [0, inf)")
     if cfg.dynamics != "point":  # the rigid-body drones need MuJoCo (a clear MissingExtra)
@@ -328,41 +399,99 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
 
 
 def config_field_names() -> list[str]:
-    return [f.name for f in dataclasses.fields(Config)]
+    """Every settable Config name, dotted for the groups (``planner.grid_shape``)."""
+    names = []
+    for f in dataclasses.fields(Config):
+        if f.name in CONFIG_GROUPS:
+            names += [f"{f.name}.{g.name}" for g in dataclasses.fields(CONFIG_GROUPS[f.name])]
+        else:
+            names.append(f.name)
+    return names
 
 
-def coerce_config_value(name: str, text):
-    """Parse a ``--set FIELD=VALUE`` string (or TOML value) into the type of Config.<name>."""
-    field = {f.name: f for f in dataclasses.fields(Config)}[name]
-    if dataclasses.is_dataclass(field.default):
-        if isinstance(text, dict):  # a TOML table, e.g. [config.camera]
-            return nested_config_value(name, text)
-        sub = [f.name for f in dataclasses.fields(field.default)]
-        raise ValueError(
-            f"Config.{name} is a group of settings: set its fields as {name}.FIELD=VALUE "
-            f"(fields: {sub})"
-        )
-    return _coerce(f"Config.{name}", field, text)
+def _unknown_config_name(name: str) -> ValueError:
+    return ValueError(
+        f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; Physics fields: "
+        f"{list(PHYSICS_DEFAULTS)}; Config fields: {config_field_names()}"
+    )
 
 
-def nested_config_value(name: str, overrides: dict):
-    """Config.<name>, a group of settings (a dataclass such as ``camera``), with its FIELD →
-    value overrides (``--set camera.width=96``); each value parsed as that field's type."""
-    fields = {f.name: f for f in dataclasses.fields(Config)}
-    groups = [k for k, f in fields.items() if dataclasses.is_dataclass(f.default)]
-    if name not in groups:
-        first = next(iter(overrides), "FIELD")
-        raise ValueError(f"{name}.{first}: Config.{name} is not a group of settings ({groups})")
-    default = fields[name].default
-    sub = {f.name: f for f in dataclasses.fields(default)}
-    values = {}
-    for key, text in overrides.items():
-        if key not in sub:
+def resolve_config_name(name: str) -> tuple[str | None, str]:
+    """(group, field) of a Config setting: ``planner.grid_shape`` → ("planner", "grid_shape");
+    a bare group field ``grid_shape`` → the same when exactly one group has it; a top-level
+    field → (None, name). Removed, Physics and unknown names raise ``ValueError``."""
+    top = {f.name for f in dataclasses.fields(Config)} - CONFIG_GROUPS.keys()
+    head, dot, sub = name.partition(".")
+    if dot:
+        if head not in CONFIG_GROUPS:
             raise ValueError(
-                f"unknown field {name}.{key}; {type(default).__name__} fields: {list(sub)}"
+                f"{name}: Config.{head} is not a group of settings ({list(CONFIG_GROUPS)})"
             )
-        values[key] = _coerce(f"Config.{name}.{key}", sub[key], text)
-    return dataclasses.replace(default, **values)  # the group's own checks run here
+        fields = [f.name for f in dataclasses.fields(CONFIG_GROUPS[head])]
+        if sub not in fields:
+            raise ValueError(
+                f"unknown field {name}; {CONFIG_GROUPS[head].__name__} fields: {fields}"
+            )
+        return head, sub
+    if name in top:
+        return None, name
+    if name in REMOVED_CONFIG_FIELDS:
+        raise ValueError(REMOVED_CONFIG_FIELDS[name])
+    if name in PHYSICS_DEFAULTS:
+        raise ValueError(physics_field_message(name))
+    owners = [
+        g for g in _BARE_GROUPS if name in {f.name for f in dataclasses.fields(CONFIG_GROUPS[g])}
+    ]
+    if len(owners) > 1:
+        raise ValueError(f"{name} is ambiguous: say which group ({[f'{g}.{name}' for g in owners]})")
+    if not owners:
+        raise _unknown_config_name(name)
+    return owners[0], name
+
+
+def config_settings(settings: dict) -> dict:
+    """Config settings by canonical name (top-level fields bare, group fields dotted:
+    ``planner.grid_shape``), each value parsed as its field's type (``--set`` text, TOML or
+    JSON values). Names are dotted, bare (resolved by `resolve_config_name`) or a group with a
+    table of its fields (``[config.planner]``, a study.json group) or a group instance."""
+    out = {}
+    for name, value in settings.items():
+        if name in CONFIG_GROUPS:
+            if isinstance(value, CONFIG_GROUPS[name]):
+                out[name] = value
+                continue
+            if not isinstance(value, dict):
+                sub = [f.name for f in dataclasses.fields(CONFIG_GROUPS[name])]
+                raise ValueError(
+                    f"Config.{name} is a group of settings: set its fields as "
+                    f"{name}.FIELD=VALUE (fields: {sub})"
+                )
+            out.update(config_settings({f"{name}.{k}": v for k, v in value.items()}))
+            continue
+        group, field = resolve_config_name(name)
+        owner = Config if group is None else CONFIG_GROUPS[group]
+        spec = {f.name: f for f in dataclasses.fields(owner)}[field]
+        key = field if group is None else f"{group}.{field}"
+        out[key] = _coerce(f"Config.{key}", spec, value)
+    return out
+
+
+def with_settings(cfg: Config, settings: dict | None = None, /, **more) -> Config:
+    """``cfg`` with the given settings (names and values as `config_settings` reads them);
+    a group's own checks (e.g. Camera's) run. Not validated: see `validate_config`."""
+    values = config_settings({**(settings or {}), **more})
+    top = {k: v for k, v in values.items() if "." not in k}
+    for group in CONFIG_GROUPS:
+        prefix = f"{group}."
+        sub = {k[len(prefix) :]: v for k, v in values.items() if k.startswith(prefix)}
+        if sub:
+            top[group] = dataclasses.replace(top.get(group, getattr(cfg, group)), **sub)
+    return dataclasses.replace(cfg, **top)
+
+
+def make_config(settings: dict | None = None, /, **more) -> Config:
+    """The default Config with the given settings (`with_settings`)."""
+    return with_settings(Config(), settings, **more)
 
 
 def _coerce(label: str, field: dataclasses.Field, text):
