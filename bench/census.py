@@ -138,7 +138,9 @@ def random_gains(rng: np.random.Generator, cfg: Config) -> dict[str, float]:
     """Gains anywhere in their allowed ranges (see the docstring)."""
     maybe_zero = {n: rng.uniform() < 0.15 for n in ("phi_n", "phi_o", "beta")}
     tau = _log_uniform(rng, 0.2, 20.0)
-    delta_max = cfg.inflate_max_cells * cfg.grid_cell if cfg.perception == "depth" else 2.0
+    delta_max = (
+        cfg.planner.inflate_max_cells * cfg.planner.grid_cell if cfg.perception == "depth" else 2.0
+    )
     return {
         "phi_n": 0.0 if maybe_zero["phi_n"] else _log_uniform(rng, 1e-2, 1e2),
         "phi_g": _log_uniform(rng, 1e-2, 1e2),

@@ -174,7 +174,7 @@ def stage_inputs(scenario, batch):
 
 def bench_stages(scenario, batch):
     params, cfg, worlds, keys, pos, vel, state = stage_inputs(scenario, batch)
-    cam, cell = cfg.camera, cfg.grid_cell
+    cam, cell = cfg.camera, cfg.planner.grid_cell
     m = N_AGENTS
     rot = jax.vmap(jax.vmap(rd.yaw_pitch_rotation))(state.yaw)
 
@@ -188,24 +188,26 @@ def bench_stages(scenario, batch):
     @per_drone
     def voxelise(w, lo, org, depth, p, r):
         lo = depth_perception.integrate_projective(lo, org, cell, depth, cam, p, r)
-        free = ~depth_perception.blocked_cells(lo > 0, params.delta, cell, cfg.inflate_max_cells)
+        free = ~depth_perception.blocked_cells(
+            lo > 0, params.delta, cell, cfg.planner.inflate_max_cells
+        )
         return lo, free
 
     @per_drone
     def plan(w, lo, org, free, p):
         goal_cell = grid_astar.world_to_cell(w.goal, org, cell)
-        seed = grid_astar.goal_seed(cfg.map_shape, goal_cell, free=free)
+        seed = grid_astar.goal_seed(cfg.depth.map_shape, goal_cell, free=free)
         dist, conv, rounds = depth_perception.plan_distance(
-            free, seed, jnp.full(cfg.map_shape, jnp.inf), cfg.wavefront_rounds
+            free, seed, jnp.full(cfg.depth.map_shape, jnp.inf), cfg.planner.wavefront_rounds
         )
         res = grid_astar.select_w1(
-            free, dist, grid_astar.world_to_cell(p, org, cell), goal_cell, cfg.path_steps,
-            grid_astar.los_samples(cfg.map_shape),
+            free, dist, grid_astar.world_to_cell(p, org, cell), goal_cell, cfg.planner.path_steps,
+            grid_astar.los_samples(cfg.depth.map_shape),
         )  # fmt: skip
         w1 = grid_astar.cell_to_world(res.w1_cell, org, cell)
         occ = lo > 0
         w2 = occ_lib.nearest_occupied(occ, org, cell, p).point
-        seg = occ_lib.segment_nearest_occupied(occ, org, cell, p, w1, cfg.segment_samples)
+        seg = occ_lib.segment_nearest_occupied(occ, org, cell, p, w1, cfg.planner.segment_samples)
         return w1, w2, seg.w3, rounds
 
     @jax.jit
@@ -305,8 +307,8 @@ class NumpyPipeline:
         m = world.starts.shape[0]
         self.pos = np.asarray(world.starts, np.float64).copy()
         self.vel = np.zeros_like(self.pos)
-        self.shape = cfg.map_shape
-        self.cell = cfg.grid_cell
+        self.shape = cfg.depth.map_shape
+        self.cell = cfg.planner.grid_cell
         self.centre = np.asarray(self.shape) // 2
         self.lo = [np.zeros(self.shape) for _ in range(m)]
         self.origin = [(np.floor(q / self.cell) - self.centre) * self.cell for q in self.pos]
@@ -444,7 +446,7 @@ class NumpyPipeline:
         free = free | np.isfinite(seed)
         d = np.where(free, seed, np.inf)
         relaxed = self._bellman(d, free, seed)
-        for _ in range(self.cfg.wavefront_rounds):
+        for _ in range(self.cfg.planner.wavefront_rounds):
             if np.array_equal(relaxed, d):
                 break
             d = self._sweep(relaxed, free, True)
@@ -467,7 +469,7 @@ class NumpyPipeline:
         return np.where(border & free, np.linalg.norm(g - gcell, axis=-1), np.inf)
 
     def los(self, free, a, b, skip=0.0):
-        n = grid_astar.los_samples(self.cfg.map_shape)
+        n = grid_astar.los_samples(self.cfg.depth.map_shape)
         t = np.linspace(0, 1, n)
         idx = np.floor(a + t[:, None] * (b - a) + 0.5).astype(int)
         inb = np.all((idx >= 0) & (idx < self.shape), -1)
@@ -491,7 +493,7 @@ class NumpyPipeline:
             k = np.argmin(sc)
             c = c + o5[k] if np.isfinite(sc[k]) else c
         path = [start, c]
-        for _ in range(self.cfg.path_steps - 1):
+        for _ in range(self.cfg.planner.path_steps - 1):
             dn = dp[tuple((c + offs + 2).T)]
             k = np.argmin(dn + cost)
             if dn[k] < dp[tuple(c + 2)]:
@@ -529,7 +531,7 @@ class NumpyPipeline:
         cy, sy = np.cos(self.yaw[i]), np.sin(self.yaw[i])
         rot = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]])
         here = np.floor((p - self.origin[i]) / cell).astype(int) - self.centre
-        if np.any(np.abs(here) > np.minimum(cfg.recenter_margin, self.centre - 1)):
+        if np.any(np.abs(here) > np.minimum(cfg.depth.recenter_margin, self.centre - 1)):
             lo = np.zeros(self.shape)
             src = [slice(max(h, 0), n + min(h, 0)) for h, n in zip(here, self.shape, strict=True)]
             dst = [slice(max(-h, 0), n - max(h, 0)) for h, n in zip(here, self.shape, strict=True)]
@@ -546,7 +548,7 @@ class NumpyPipeline:
         w1 = self.goal if vis else org + (w1c + 0.5) * cell
         vis = vis and np.linalg.norm(self.goal - p) <= self.cam.far
         w2, _ = self.nearest_cube(occ, org, cell, p)
-        s = np.linspace(0, 1, cfg.segment_samples)
+        s = np.linspace(0, 1, cfg.planner.segment_samples)
         best = (np.inf, None)
         for q in p + s[:, None] * (w1 - p):
             pt, d = self.nearest_cube(occ, org, cell, q)

@@ -5,15 +5,15 @@ it over agents. Notation follows the paper: p_{i-j} = x_i - x_j, hats are unit v
 
 Choices the paper leaves open (documented in the README; each a Config field, so the
 ``readings`` sweep can measure what the paper's conclusions depend on):
-- eq. 1's "min-max scaling" of |v_des| to [-φmax, φmax] (``Config.eq1_scaling``): "norm"
+- eq. 1's "min-max scaling" of |v_des| to [-φmax, φmax] (``Config.readings.eq1_scaling``): "norm"
   (default) clamps the norm, v_des ← v_des · min(1, φmax / |v_des|), keeping the direction;
   "axis" clips each component to [-φmax, φmax] (the direction may turn, |v| ≤ √3 φmax).
 - eq. 5 applies "when the agent is within a certain distance from the nearest obstacle"
-  (``Config.eq5_gate``): "obstacle" (default) while |p_{i-w2}| < σs, w2 being the nearest
+  (``Config.readings.eq5_gate``): "obstacle" (default) while |p_{i-w2}| < σs, w2 being the nearest
   obstacle point; "either" while min(|p_{w4-w3}|, |p_{i-w2}|) < σs, i.e. while either term of
   eq. 4 pushes. See `eq5_gate_distance` for why σs.
-- which part eq. 5 removes (``Config.eq5_sides``): "both" (default, the equation as printed)
-  removes the whole component along n̂ = p̂(w4-w3); "obstacle-ward" (the text: "remove
+- which part eq. 5 removes (``Config.readings.eq5_sides``): "both" (default, the equation as
+  printed) removes the whole component along n̂ = p̂(w4-w3); "obstacle-ward" (the text: "remove
   v_ij's components that align with p̂(w3-w4)") removes it only where it points toward the
   obstacle, v_ij·n̂ < 0, since n̂ points from the obstacle point w3 to the path point w4.
 - the |N| nearest neighbours are chosen by true distance each tick (ties by index).
@@ -195,12 +195,12 @@ def goflock_velocity(
     if weights is not None:
         v_nbr = weights[:, None] * v_nbr
     v_nbr = apply_eq5(
-        params, v_nbr, percept.w4 - percept.w3, eq5_gate_distance(p_i, percept, cfg.eq5_gate),
-        cfg.eq5_sides, temperature,
+        params, v_nbr, percept.w4 - percept.w3,
+        eq5_gate_distance(p_i, percept, cfg.readings.eq5_gate), cfg.readings.eq5_sides, temperature,
     )  # fmt: skip
     v_obs = obstacle_term(params, p_i, percept, temperature=temperature)
     v = v_goal + jnp.sum(v_nbr, axis=0) + v_obs
-    return scale_command(v, params.phi_max, cfg.eq1_scaling, temperature)
+    return scale_command(v, params.phi_max, cfg.readings.eq1_scaling, temperature)
 
 
 def soft_neighbour_weights(pos: jax.Array, i: jax.Array, k: int, temperature: float):

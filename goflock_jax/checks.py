@@ -28,14 +28,15 @@ def check_delta(params: Params, cfg: Config) -> None:
     larger δ is an error (it would be clamped)."""
     if cfg.perception != "depth":
         return
-    limit = cfg.inflate_max_cells * cfg.grid_cell
+    cell = cfg.planner.grid_cell
+    limit = cfg.planner.inflate_max_cells * cell
     delta = np.asarray(params.delta, np.float64)
     if np.any(delta > limit + 1e-9):
         raise ValueError(
-            f"Params.delta = {delta.tolist()} m is more than Config.inflate_max_cells = "
-            f"{cfg.inflate_max_cells} cells of Config.grid_cell = {cfg.grid_cell} m "
+            f"Params.delta = {delta.tolist()} m is more than Config.planner.inflate_max_cells = "
+            f"{cfg.planner.inflate_max_cells} cells of Config.planner.grid_cell = {cell} m "
             f"({limit:g} m), the largest inflation depth perception can apply; raise "
-            f"inflate_max_cells to at least {int(np.ceil(np.max(delta) / cfg.grid_cell - 1e-9))}"
+            f"inflate_max_cells to at least {int(np.ceil(np.max(delta) / cell - 1e-9))}"
         )
 
 
@@ -50,10 +51,11 @@ def check_params(params: Params, cfg: Config | None = None) -> None:
 
 def check_grid(cfg: Config, world: World, name: str) -> None:
     """The known-map planner grid covers the world's bounds (one unbatched world)."""
-    need = geometry.grid_shape_for_bounds(np.asarray(world.bounds), cfg.grid_cell)
-    if any(n > g for n, g in zip(need, cfg.grid_shape, strict=True)):
+    need = geometry.grid_shape_for_bounds(np.asarray(world.bounds), cfg.planner.grid_cell)
+    if any(n > g for n, g in zip(need, cfg.planner.grid_shape, strict=True)):
         raise ValueError(
-            f"Config.grid_shape = {cfg.grid_shape} at grid_cell = {cfg.grid_cell} m does not "
+            f"Config.planner.grid_shape = {cfg.planner.grid_shape} at grid_cell = "
+            f"{cfg.planner.grid_cell} m does not "
             f"cover world {name} (needs at least {need}); raise grid_shape or grid_cell"
         )
 

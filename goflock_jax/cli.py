@@ -7,7 +7,6 @@ results page, `studies.report`)."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 import tomllib
@@ -19,13 +18,12 @@ from goflock_jax.params import (
     CONTROLLERS,
     DYNAMICS,
     PERCEPTIONS,
-    REMOVED_CONFIG_FIELDS,
     Config,
-    coerce_config_value,
-    config_field_names,
+    PlannerConfig,
+    config_settings,
     load_params,
+    make_config,
     make_params,
-    nested_config_value,
     params_to_dict,
 )
 from goflock_jax.physics import PHYSICS_DEFAULTS, make_physics
@@ -35,32 +33,19 @@ DEFAULT_OUT = "results/run"
 
 
 def _split_settings(items: dict) -> tuple[dict, dict, dict]:
-    """Sort FIELD → value pairs into Params, Physics and Config overrides; unknown names are
+    """Sort FIELD → value pairs into Params, Physics and Config overrides; the Config ones by
+    canonical name (``planner.grid_shape``, parsed: `params.config_settings`), so dotted and
+    bare names, and TOML tables of a group (``[config.planner]``), all work. Unknown names are
     errors."""
-    params, physics, config, groups = {}, {}, {}, {}
-    cfg_fields = set(config_field_names())
+    params, physics, config = {}, {}, {}
     for name, value in items.items():
-        head, dot, sub = name.partition(".")
         if name in PARAM_DEFAULTS:
             params[name] = value
         elif name in PHYSICS_DEFAULTS:
             physics[name] = value
-        elif dot and head in cfg_fields:  # a field of a group of settings: camera.width
-            groups.setdefault(head, {})[sub] = value
-        elif name in cfg_fields and isinstance(value, dict):  # a TOML table [config.camera]
-            groups.setdefault(name, {}).update(value)
-        elif name in cfg_fields:
-            config[name] = coerce_config_value(name, value)
-        elif name in REMOVED_CONFIG_FIELDS:
-            raise ValueError(f"--set {name}: {REMOVED_CONFIG_FIELDS[name]}")
         else:
-            raise ValueError(
-                f"unknown field {name!r}; Params fields: {list(PARAM_DEFAULTS)}; "
-                f"Physics fields: {list(PHYSICS_DEFAULTS)}; Config fields: {sorted(cfg_fields)}"
-            )
-    for name, overrides in groups.items():
-        config[name] = nested_config_value(name, overrides)
-    return params, physics, config
+            config[name] = value
+    return params, physics, config_settings(config)
 
 
 def _read_toml(path: str) -> dict:
@@ -252,17 +237,17 @@ def study_from_args(args):
         if getattr(args, name) is not None:
             cfg_over[name] = getattr(args, name)
     scenario = None if args.world else (args.scenario or "pillars")
-    if scenario is not None and "grid_shape" not in cfg_over:
+    if scenario is not None and "planner.grid_shape" not in cfg_over:
         if scenario not in scenarios.SCENARIOS:
             raise ValueError(f"--scenario {scenario!r}; allowed: {sorted(scenarios.SCENARIOS)}")
-        cfg_over["grid_shape"] = scenarios.SCENARIO_GRID[scenario]
-    if args.world and "grid_shape" not in cfg_over:
-        cell = cfg_over.get("grid_cell", Config.grid_cell)
+        cfg_over["planner.grid_shape"] = scenarios.SCENARIO_GRID[scenario]
+    if args.world and "planner.grid_shape" not in cfg_over:
+        cell = cfg_over.get("planner.grid_cell", PlannerConfig.grid_cell)
         shapes = [
             geometry.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell) for f in args.world
         ]
-        cfg_over["grid_shape"] = tuple(max(s[i] for s in shapes) for i in range(3))
-    cfg = dataclasses.replace(Config(), **cfg_over)
+        cfg_over["planner.grid_shape"] = tuple(max(s[i] for s in shapes) for i in range(3))
+    cfg = make_config(cfg_over)
     controllers = tuple(c.strip() for c in args.controller.split(",") if c.strip())
     for c in controllers:
         if c not in CONTROLLERS:
@@ -354,7 +339,7 @@ def tune_from_args(args):
             f"--set {sorted(physics_over)[0]}: goflock tune flies the default physical model "
             "(Physics fields cannot be set for tuning)"
         )
-    for name in ("grid_shape", "t_max", "smooth_temperature"):
+    for name in ("planner.grid_shape", "t_max", "smooth_temperature"):
         if name in cfg_over:
             raise ValueError(f"--set {name}: set by tune itself (use --horizon/--temperature)")
     base = params_to_dict(load_params(args.params)) if args.params else {}

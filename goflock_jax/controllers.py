@@ -11,7 +11,8 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
     eq. 3 always attracts to g and eq. 4 keeps only its w2 term (w2, the nearest obstacle point,
     is still sensed). The paper says "the baseline follows Eqs. 1-5": with w3/w4 gone, eq. 5
     keeps the only obstacle direction left, p̂(i-w2) (as ablation mode 2 does), applied while
-    |p_{i-w2}| < σs — ``Config.baseline_eq5`` (default on), for baseline and mcguire alike.
+    |p_{i-w2}| < σs — ``Config.baselines.baseline_eq5`` (default on), for baseline and mcguire
+    alike.
     With it off (eq. 5 dropped with w3/w4), every Experiment 1 and 2 flight collides: the
     neighbours behind push the front drones (eq. 2, up to 18 m/s each) harder than eq. 4 can
     push back (at most 12 m/s), which is not the behaviour the paper reports for its Baseline.
@@ -55,12 +56,12 @@ Controllers (paper, Baseline Comparisons and Ablation Study):
     GO-Flock's perception (w1 from the planner) with obstacle avoidance reduced:
     (1) eqs. 4 and 5 off; (2) eq. 4 keeps only its w2 term and eq. 5 projects out p̂(i-w2)
     (applied while |p_{i-w2}| < σs, the only distance this mode has); (3) eq. 4's w2 term off,
-    eq. 5 exactly as GO-Flock's (p̂(w4-w3), gated by ``Config.eq5_gate``). With the default
+    eq. 5 exactly as GO-Flock's (p̂(w4-w3), gated by ``Config.readings.eq5_gate``). With the default
     gate ("obstacle", |p_{i-w2}| < σs) modes 2 and 3 switch eq. 5 on at the same distance.
 
-Every law that uses eq. 5 reads ``Config.eq5_sides`` (both / obstacle-ward, see apf.py) for
+Every law that uses eq. 5 reads ``Config.readings.eq5_sides`` (both / obstacle-ward, see apf.py) for
 its projection direction, and every eqs. 1-5 law scales its command to φmax as
-``Config.eq1_scaling`` says; Olfati-Saber's command is not eq. 1 and keeps the norm clamp.
+``Config.readings.eq1_scaling`` says; Olfati-Saber's command is not eq. 1 and keeps the norm clamp.
 
 ``olfati-saber``
     Olfati-Saber (2006), Algorithm 3: u_i = u^α + u^β + u^γ (an acceleration), see
@@ -102,17 +103,17 @@ def apf_sum(
     """Eq. 1's sum before the scaling, with switchable terms (all switches are static).
 
     target: the attraction point of eq. 3 (w1 or g). projection: None (no eq. 5), "w34"
-    (GO-Flock's p̂(w4-w3), gated by ``cfg.eq5_gate``) or "w2" (p̂(i-w2), gated by |p_{i-w2}|
-    < σs, the only distance it has). ``cfg.eq5_sides`` applies to both (None: defaults).
+    (GO-Flock's p̂(w4-w3), gated by ``cfg.readings.eq5_gate``) or "w2" (p̂(i-w2), gated by |p_{i-w2}|
+    < σs, the only distance it has). ``cfg.readings.eq5_sides`` applies to both (None: defaults).
     """
     cfg = Config() if cfg is None else cfg
     v_nbr = neighbour_term(params, p_i, neighbours)
     if projection == "w34":
-        gate = apf.eq5_gate_distance(p_i, percept, cfg.eq5_gate)
-        v_nbr = apply_eq5(params, v_nbr, percept.w4 - percept.w3, gate, cfg.eq5_sides)
+        gate = apf.eq5_gate_distance(p_i, percept, cfg.readings.eq5_gate)
+        v_nbr = apply_eq5(params, v_nbr, percept.w4 - percept.w3, gate, cfg.readings.eq5_sides)
     elif projection == "w2":
         gate = apf.eq5_gate_distance(p_i, percept, "obstacle")
-        v_nbr = apply_eq5(params, v_nbr, p_i - percept.w2, gate, cfg.eq5_sides)
+        v_nbr = apply_eq5(params, v_nbr, p_i - percept.w2, gate, cfg.readings.eq5_sides)
     elif projection is not None:
         raise ValueError(f"projection {projection!r}; allowed: None, 'w34', 'w2'")
     v = goal_term(params, p_i, target) + jnp.sum(v_nbr, axis=0)
@@ -131,7 +132,7 @@ _cfg = apf.view_config
 
 def _scaled(params: Params, view: AgentView, v: jax.Array) -> jax.Array:
     """Eq. 1's scaling to φmax as the view's Config reads it (``eq1_scaling``)."""
-    return scale_command(v, params.phi_max, _cfg(view).eq1_scaling)
+    return scale_command(v, params.phi_max, _cfg(view).readings.eq1_scaling)
 
 
 def _own(view: AgentView):
@@ -140,9 +141,9 @@ def _own(view: AgentView):
 
 def baseline_sum(params: Params, view: AgentView) -> jax.Array:
     """The Baseline's eq. 1 sum (before the clamp): g-attraction, eq. 2, eq. 4's w2 term; with
-    ``Config.baseline_eq5`` also eq. 5 along p̂(i-w2) (gated by |p_{i-w2}| < σs)."""
+    ``Config.baselines.baseline_eq5`` also eq. 5 along p̂(i-w2) (gated by |p_{i-w2}| < σs)."""
     p_i, nbrs, own = _own(view)
-    projection = "w2" if _cfg(view).baseline_eq5 else None
+    projection = "w2" if _cfg(view).baselines.baseline_eq5 else None
     return apf_sum(
         params, p_i, nbrs, own, view.goal, use_w2=True, use_w34=False, projection=projection,
         cfg=_cfg(view),
@@ -151,7 +152,7 @@ def baseline_sum(params: Params, view: AgentView) -> jax.Array:
 
 def baseline_law(params: Params, view: AgentView) -> jax.Array:
     """Baseline: eqs. 1-5 with w1 = g, w3/w4 removed, no perception module; eq. 5 along
-    p̂(i-w2) while ``Config.baseline_eq5`` (the default), none without it."""
+    p̂(i-w2) while ``Config.baselines.baseline_eq5`` (the default), none without it."""
     return _scaled(params, view, baseline_sum(params, view))
 
 

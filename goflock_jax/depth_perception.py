@@ -11,7 +11,7 @@ and runs once per perception period (``Config.perception_hz``, 5 Hz). ``pos`` / 
 the believed ones: the image is rendered from, and fused at, the believed pose (see "Pose
 noise" below). Per drone, one update does:
 
-1. **Heading** (``Config.heading``). The camera is level (no pitch, no roll) and looks along
+1. **Heading** (``Config.depth.heading``). The camera is level (no pitch, no roll) and looks along
    the yaw ψ kept in the state. ``"velocity"`` (default): the target yaw is the direction of
    the horizontal velocity when it exceeds ``heading_min_speed`` (0.3 m/s), otherwise the
    direction of the drone's previous w1 (at start: the goal). ``"goal"``: always toward the
@@ -148,20 +148,22 @@ class DepthMaps:
 
 
 def _centre_cell(cfg: Config) -> np.ndarray:
-    return np.asarray(cfg.map_shape, np.int32) // 2
+    return np.asarray(cfg.depth.map_shape, np.int32) // 2
 
 
 def window_origin(cfg: Config, p) -> jax.Array:
     """Lattice-aligned window origin f32[3] putting ``p`` in the centre cell."""
-    cell = cfg.grid_cell
+    cell = cfg.planner.grid_cell
     idx = jnp.floor(jnp.asarray(p, jnp.float32) / cell).astype(jnp.int32) - _centre_cell(cfg)
     return idx.astype(jnp.float32) * cell
 
 
 def window_goal_seed(cfg: Config, world: World, origin) -> jax.Array:
     """The goal's seeds f32[X,Y,Z] of the window at ``origin``, free cells not yet masked."""
-    goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cfg.grid_cell)
-    return grid_astar.goal_seed(cfg.map_shape, goal_cell)
+    goal_cell = grid_astar.world_to_cell(
+        world.goal.astype(jnp.float32), origin, cfg.planner.grid_cell
+    )
+    return grid_astar.goal_seed(cfg.depth.map_shape, goal_cell)
 
 
 def _wrap(a):
@@ -173,7 +175,7 @@ def next_yaw(cfg: Config, yaw, p, v, w1_prev, goal, physics: Physics | None = No
     heading_gain / heading_min_speed, the defaults when None)."""
     physics = default_physics() if physics is None else physics
     to_goal = goal[:2] - p[:2]
-    if cfg.heading == "goal":
+    if cfg.depth.heading == "goal":
         target = jnp.arctan2(to_goal[1], to_goal[0])
     else:
         to_w1 = w1_prev[:2] - p[:2]
@@ -192,14 +194,14 @@ def render(
     ``physics``: the other drones' radius (the defaults when None)."""
     cam = cfg.camera
     radius = (default_physics() if physics is None else physics).drone_radius
-    if cfg.drone_visibility == "invisible":
+    if cfg.depth.drone_visibility == "invisible":
         depth = rd.render_depth(world, cam, p, rotation, level=level)
     else:
         depth = rd.render_depth(
             world, cam, p, rotation, others=others, other_radius=radius,
             others_mask=others_mask, level=level,
         )  # fmt: skip
-        if cfg.drone_visibility == "masked":
+        if cfg.depth.drone_visibility == "masked":
             depth = rd.mask_drones(
                 depth, cam, p, rotation, others, radius=radius, others_mask=others_mask
             )
@@ -296,7 +298,7 @@ def init(params: Params, cfg: Config, world: World, key) -> DepthMaps:
     del params, key
     starts = world.starts.astype(jnp.float32)
     m = starts.shape[0]
-    shape = (m, *cfg.map_shape)
+    shape = (m, *cfg.depth.map_shape)
     to_goal = world.goal[None, :2] - starts[:, :2]
     origin = jax.vmap(lambda p: window_origin(cfg, p))(starts)
     return DepthMaps(
@@ -318,9 +320,9 @@ def move_window(cfg: Config, world: World, log_odds, origin, goal_seed, p):
     A ``lax.cond``: in a scenario-by-scenario loop (``Config.scenario_loop``) the grid is only
     shifted for the drones whose window moves (at 2 m/s at most every fifth update: the window
     moves after more than ``recenter_margin`` = 4 cells, 2 m)."""
-    cell = cfg.grid_cell
+    cell = cfg.planner.grid_cell
     here = jnp.floor((p - origin) / cell).astype(jnp.int32) - _centre_cell(cfg)
-    margin = np.minimum(cfg.recenter_margin, _centre_cell(cfg) - 1)
+    margin = np.minimum(cfg.depth.recenter_margin, _centre_cell(cfg) - 1)
     move = jnp.any(jnp.abs(here) > margin)
 
     def shift(window):
@@ -354,7 +356,9 @@ def _sense(params, physics, cfg: Config, world: World, state_i, i, p, v, others,
     depth = render(
         cfg, world, p, rotation, others, others_mask, key, level=body_rot is None, physics=physics
     )
-    log_odds = integrate_projective(log_odds, origin, cfg.grid_cell, depth, cfg.camera, p, rotation)
+    log_odds = integrate_projective(
+        log_odds, origin, cfg.planner.grid_cell, depth, cfg.camera, p, rotation
+    )
     return log_odds, yaw
 
 
@@ -362,26 +366,26 @@ def _plan_inputs(params, cfg: Config, world: World, origin, log_odds, goal_seed,
                  dist_prev, planned, moved):  # fmt: skip
     """Step 5 and the planner's inputs for one drone (``moved``: its window moved in this
     update): returns (occupied, free, seed, init, warm)."""
-    cell = cfg.grid_cell
+    cell = cfg.planner.grid_cell
     occupied = log_odds > 0.0
     # 5. inflation
     delta = jax.lax.stop_gradient(params.delta)
-    free = ~blocked_cells(occupied, delta, cell, cfg.inflate_max_cells, cfg.kernels)
+    free = ~blocked_cells(occupied, delta, cell, cfg.planner.inflate_max_cells, cfg.kernels)
     # 6. = grid_astar.goal_seed(shape, goal_cell, free): a goal in the window seeds its cell
     # even if blocked, boundary seeds only where free
     goal_cell = grid_astar.world_to_cell(world.goal.astype(jnp.float32), origin, cell)
-    seed = jnp.where(free | grid_astar._inside(cfg.map_shape, goal_cell), goal_seed, jnp.inf)
-    if cfg.warm_start:
+    seed = jnp.where(free | grid_astar._inside(cfg.depth.map_shape, goal_cell), goal_seed, jnp.inf)
+    if cfg.planner.warm_start:
         warm = planned & ~moved & ~occ_lib.any_true(free_prev & ~free)
         init_d = jnp.where(warm, dist_prev, jnp.inf)
     else:
-        warm, init_d = jnp.bool_(False), jnp.full(cfg.map_shape, jnp.inf, jnp.float32)
+        warm, init_d = jnp.bool_(False), jnp.full(cfg.depth.map_shape, jnp.inf, jnp.float32)
     return occupied, free, seed, init_d, warm
 
 
 def _percept(cfg, world, origin, p, occupied, free, dist):
     """Step 7 for one drone."""
-    cell = cfg.grid_cell
+    cell = cfg.planner.grid_cell
     goal = world.goal.astype(jnp.float32)
     goal_cell = grid_astar.world_to_cell(goal, origin, cell)
     agent_cell = grid_astar.world_to_cell(p, origin, cell)
@@ -390,8 +394,8 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
         dist,
         agent_cell,
         goal_cell,
-        cfg.path_steps,
-        grid_astar.los_samples(cfg.map_shape),
+        cfg.planner.path_steps,
+        grid_astar.los_samples(cfg.depth.map_shape),
         kernels=cfg.kernels,
     )
     in_range = jnp.sum((goal - p) ** 2) <= cfg.camera.far**2
@@ -399,9 +403,9 @@ def _percept(cfg, world, origin, p, occupied, free, dist):
     w1 = jnp.where(plan.goal_visible, goal, grid_astar.cell_to_world(plan.w1_cell, origin, cell))
     # Trees fill ~200 of the 1 600 columns of a default window: search those when they are at
     # most a quarter (occupancy.nearest_and_segment; the same answer either way).
-    max_columns = cfg.map_shape[0] * cfg.map_shape[1] // 4
+    max_columns = cfg.depth.map_shape[0] * cfg.depth.map_shape[1] // 4
     near, seg = occ_lib.nearest_and_segment(
-        occupied, origin, cell, p, w1, cfg.segment_samples, max_columns=max_columns,
+        occupied, origin, cell, p, w1, cfg.planner.segment_samples, max_columns=max_columns,
         kernels=cfg.kernels,
     )  # fmt: skip
     return Percept(w1=w1, w2=near.point, w3=seg.w3, w4=seg.w4, goal_visible=goal_visible)
@@ -442,7 +446,7 @@ def update(
     # the pure-JAX sweeps go one drone after another (under vmap each would run as many rounds
     # as the slowest).
     def solve(fr, s, i, w):
-        return plan_distance(fr, s, i, cfg.wavefront_rounds, w, cfg.kernels)
+        return plan_distance(fr, s, i, cfg.planner.wavefront_rounds, w, cfg.kernels)
 
     if native.use_native(cfg.kernels):
         dist, converged, rounds = jax.vmap(solve)(free, seed, init_d, warm)
@@ -474,6 +478,6 @@ def depth_images(
 
 def memory_bytes(cfg: Config, n_agents: int) -> dict[str, int]:
     """State bytes of the backend: per drone and per scenario."""
-    n = math.prod(cfg.map_shape)
+    n = math.prod(cfg.depth.map_shape)
     per_drone = 4 * n + 4 * n + n + 4 * n + 4 * (3 + 1 + 3) + 1 + 4
     return {"per_drone": per_drone, "per_scenario": per_drone * n_agents}

@@ -29,7 +29,14 @@ from tqdm.auto import tqdm
 from goflock_jax import metrics, native, parallel, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta, check_grid, check_physics
-from goflock_jax.params import Config, params_to_dict, validate_config, validate_params
+from goflock_jax.params import (
+    Config,
+    make_config,
+    params_to_dict,
+    validate_config,
+    validate_params,
+    with_settings,
+)
 from goflock_jax.physics import Physics, default_physics, physics_to_dict
 from goflock_jax.types import Params, World
 
@@ -126,11 +133,11 @@ class ScenarioSource:
             return self.file_worlds[i], Path(study.world_files[i]).name
         s = world_seed(study.seed, run)
         kwargs = {} if study.n_agents is None else {"n_agents": study.n_agents}
-        kwargs["formation"] = study.cfg.start_formation
+        kwargs["formation"] = study.cfg.readings.start_formation
         if study.scenario == "forest":  # the paper's two layouts, alternating by run
             kwargs["layout"] = run % 2
         if study.scenario == "pillars":
-            kwargs["layout"] = study.cfg.pillars_layout
+            kwargs["layout"] = study.cfg.readings.pillars_layout
         world = scenarios.SCENARIOS[study.scenario](s, **kwargs)
         return world, f"{study.scenario}:{s}"
 
@@ -198,13 +205,13 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     check_physics(study.physics, study.cfg)
     check_delta(study.params, study.cfg)
     for c in study.controllers:
-        validate_config(dataclasses.replace(study.cfg, controller=c))
+        validate_config(with_settings(study.cfg, controller=c))
     if study.runs < 1 or study.chunk < 1:
         raise ValueError(f"runs = {study.runs} and chunk = {study.chunk} must be integers >= 1")
     # Decided once for the whole study (and recorded in study.json's config): every chunk and
     # controller traces with the same kernels.
     kernels = native.resolve(study.cfg.kernels)
-    study = dataclasses.replace(study, cfg=dataclasses.replace(study.cfg, kernels=kernels))
+    study = dataclasses.replace(study, cfg=with_settings(study.cfg, kernels=kernels))
     n_devices = len(parallel.local_devices(study.devices))
     source = ScenarioSource(study)
     first, first_name = source.world(0)
@@ -242,7 +249,7 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
         if new_file:
             writer.writeheader()
         for controller in study.controllers:
-            cfg = dataclasses.replace(study.cfg, controller=controller)
+            cfg = with_settings(study.cfg, controller=controller)
             todo = [r for r in my_runs if (controller, r) not in done]
             for start in range(0, len(todo), study.chunk):
                 ids = todo[start : start + study.chunk]
@@ -280,7 +287,9 @@ def _resumable(description: dict) -> dict:
     (run r is the same whatever the total) and the kernels (native and xla give the same
     numbers bit for bit)."""
     same = {k: v for k, v in description.items() if k != "runs"}
-    same["config"] = {k: v for k, v in same.get("config", {}).items() if k != "kernels"}
+    # an older study.json wrote the config flat: compare it grouped, as written today
+    config = json.loads(json.dumps(dataclasses.asdict(make_config(same.get("config", {})))))
+    same["config"] = {k: v for k, v in config.items() if k != "kernels"}
     return same
 
 

@@ -376,9 +376,7 @@ def validate_config(cfg: Config, n_agents: int | None = None) -> Config:
         )
     # depth perception
     depth = cfg.depth
-    if len(depth.map_shape) != 3 or not all(
-        isinstance(n, int) and n >= 4 for n in depth.map_shape
-    ):
+    if len(depth.map_shape) != 3 or not all(isinstance(n, int) and n >= 4 for n in depth.map_shape):
         raise ValueError(f"Config.depth.map_shape = {depth.map_shape!r} must be 3 integers >= 4")
     for name, choices in (("drone_visibility", ("invisible", "visible", "masked")),
                           ("heading", ("velocity", "goal"))):  # fmt: skip
@@ -443,7 +441,8 @@ def resolve_config_name(name: str) -> tuple[str | None, str]:
         g for g in _BARE_GROUPS if name in {f.name for f in dataclasses.fields(CONFIG_GROUPS[g])}
     ]
     if len(owners) > 1:
-        raise ValueError(f"{name} is ambiguous: say which group ({[f'{g}.{name}' for g in owners]})")
+        choices = [f"{g}.{name}" for g in owners]
+        raise ValueError(f"{name} is ambiguous: say which group ({choices})")
     if not owners:
         raise _unknown_config_name(name)
     return owners[0], name

@@ -28,7 +28,8 @@ class KnownMap:
     dist       f32[X,Y,Z]   wavefront distance to the goal (cell units; +inf unreachable)
     origin     f32[3]       world position of the grid's corner (cell (0,0,0) spans
                             [origin, origin + cell))
-    converged  bool[]       the wavefront reached its fixed point within Config.wavefront_rounds
+    converged  bool[]       the wavefront reached its fixed point within
+                            Config.planner.wavefront_rounds
     """
 
     free: jax.Array
@@ -50,35 +51,37 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     # Conservative rasterisation: a cell is occupied when any point of it lies within δ of an
     # obstacle (centre distance < δ + half the cell diagonal), as a voxel that a surface touches
     # would be after inflation by δ. Every point of a free cell then keeps at least δ clearance.
-    half_diagonal = 0.5 * cfg.grid_cell * 3**0.5
+    half_diagonal = 0.5 * cfg.planner.grid_cell * 3**0.5
     inflate = jax.lax.stop_gradient(params.delta) + half_diagonal
     index = None
     if INDEXED_GEOMETRY:
-        shape = geometry.index_shape(cfg.grid_shape, cfg.grid_cell)
+        shape = geometry.index_shape(cfg.planner.grid_shape, cfg.planner.grid_cell)
         index = geometry.geometry_index(world, origin, shape)
-    occupied = geometry.rasterize(world, origin, cfg.grid_cell, cfg.grid_shape, inflate, index)
-    goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.grid_cell)
-    seed = grid_astar.goal_seed(cfg.grid_shape, goal_cell)
+    occupied = geometry.rasterize(
+        world, origin, cfg.planner.grid_cell, cfg.planner.grid_shape, inflate, index
+    )
+    goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.planner.grid_cell)
+    seed = grid_astar.goal_seed(cfg.planner.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
-    result = grid_astar.wavefront_from_seeds(free, seed, cfg.wavefront_rounds, cfg.kernels)
+    result = grid_astar.wavefront_from_seeds(free, seed, cfg.planner.wavefront_rounds, cfg.kernels)
     return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
 
 
 def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) -> Percept:
     """Percept of one agent at believed position p_i f32[3], from the known map."""
-    cell = cfg.grid_cell
+    cell = cfg.planner.grid_cell
     agent_cell = grid_astar.world_to_cell(p_i, known.origin, cell)
     goal_cell = grid_astar.world_to_cell(world.goal, known.origin, cell)
     plan = grid_astar.select_w1(
-        known.free, known.dist, agent_cell, goal_cell, cfg.path_steps,
-        grid_astar.los_samples(cfg.grid_shape),
+        known.free, known.dist, agent_cell, goal_cell, cfg.planner.path_steps,
+        grid_astar.los_samples(cfg.planner.grid_shape),
         kernels=cfg.kernels,
     )  # fmt: skip
     w1 = jnp.where(
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)
     )
     w2, _ = geometry.nearest_obstacle_point(world, p_i)
-    w3, w4, _ = geometry.segment_obstacle_closest(world, p_i, w1, cfg.segment_samples)
+    w3, w4, _ = geometry.segment_obstacle_closest(world, p_i, w1, cfg.planner.segment_samples)
     percept = Percept(w1=w1, w2=w2, w3=w3, w4=w4, goal_visible=plan.goal_visible)
     return jax.lax.stop_gradient(percept)
 

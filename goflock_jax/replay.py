@@ -29,9 +29,15 @@ import numpy as np
 
 from goflock_jax import experiment, extras, grid_astar, metrics, parallel, perception, registry, sim
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params, validate_config, validate_params
+from goflock_jax.params import (
+    Config,
+    make_config,
+    make_params,
+    validate_config,
+    validate_params,
+    with_settings,
+)
 from goflock_jax.physics import PHYSICS_DEFAULTS, make_physics
-from goflock_jax.raycast_depth import Camera
 from goflock_jax.types import World
 
 VIZ_MODULES = {"video": ("imageio", "imageio_ffmpeg"), "rerun": ("rerun",)}
@@ -49,20 +55,12 @@ def require_viz(what: str) -> None:
 
 
 def config_from_dict(data: dict) -> Config:
-    """The Config that ``dataclasses.asdict`` wrote into study.json (lists back to tuples)."""
-    fields = {f.name: f for f in dataclasses.fields(Config)}
-    unknown = set(data) - set(fields)
-    if unknown:
-        raise ValueError(f"study.json config: unknown field(s) {sorted(unknown)}")
-    values = {}
-    for name, value in data.items():
-        default = fields[name].default
-        if isinstance(default, Camera):
-            value = Camera(**value)
-        elif isinstance(default, tuple):
-            value = tuple(value)
-        values[name] = value
-    return validate_config(Config(**values))
+    """The Config that study.json records: grouped (``dataclasses.asdict``, a table per group)
+    or flat as older study.json files wrote it (bare names resolve to their group)."""
+    try:
+        return validate_config(make_config(data))
+    except ValueError as err:
+        raise ValueError(f"study.json config: {err}") from None
 
 
 def load_study(folder: str | Path) -> experiment.Study:
@@ -118,7 +116,7 @@ class Flight:
 
     @property
     def cfg(self) -> Config:
-        return dataclasses.replace(self.study.cfg, controller=self.controller)
+        return with_settings(self.study.cfg, controller=self.controller)
 
     @property
     def world_dict(self) -> dict:
@@ -147,7 +145,7 @@ def fly(
     runs = [int(r) for r in runs]
     for r in runs:
         check_run(study, controller, r)
-    cfg = dataclasses.replace(study.cfg, controller=controller)
+    cfg = with_settings(study.cfg, controller=controller)
     source = experiment.ScenarioSource(study)
     chunk = chunk or len(runs)
     size = parallel.padded_chunk(chunk, n_devices)
@@ -241,11 +239,11 @@ class Detail:
 def _descent(cfg: Config, dist, origin, p, shape):
     """The planned path f32[S,3] (world m) of a drone at believed p, as select_w1 walks it."""
     start = jnp.clip(
-        grid_astar.nearest_cell(grid_astar.world_to_cell(p, origin, cfg.grid_cell)),
+        grid_astar.nearest_cell(grid_astar.world_to_cell(p, origin, cfg.planner.grid_cell)),
         0, jnp.asarray(shape, jnp.int32) - 1,
     )  # fmt: skip
-    cells = grid_astar.descend_path(dist, start, cfg.path_steps, cfg.kernels)
-    return grid_astar.cell_to_world(cells, origin, cfg.grid_cell)
+    cells = grid_astar.descend_path(dist, start, cfg.planner.path_steps, cfg.kernels)
+    return grid_astar.cell_to_world(cells, origin, cfg.planner.grid_cell)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -301,12 +299,12 @@ def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
         extras["occupied"] = pstate.log_odds > 0.0
         extras["origin"] = pstate.origin
         extras["path"] = jax.lax.map(
-            lambda x: _descent(cfg, x[0], x[1], x[2], cfg.map_shape),
+            lambda x: _descent(cfg, x[0], x[1], x[2], cfg.depth.map_shape),
             (pstate.dist, pstate.origin, believed),
         )
     else:
         extras["path"] = jax.lax.map(
-            lambda p: _descent(cfg, pstate.dist, pstate.origin, p, cfg.grid_shape), believed
+            lambda p: _descent(cfg, pstate.dist, pstate.origin, p, cfg.planner.grid_shape), believed
         )
     return new, records, extras
 
@@ -352,7 +350,7 @@ def detail(flight: Flight) -> Detail:
         out.camera_pos = periods(lambda e: e["camera_pos"])
         out.camera_rot = periods(lambda e: e["camera_rot"])
         out.depth = periods(lambda e: e["depth"])
-        cell = cfg.grid_cell
+        cell = cfg.planner.grid_cell
         out.occupied = [
             [o + (np.argwhere(occ) + 0.5) * cell for o, occ in zip(*cells, strict=True)]
             for cells in ((e["origin"], e["occupied"]) for e in extras)

@@ -203,7 +203,7 @@ def record(flight, detail, series: dict[str, np.ndarray], path: str | Path) -> N
             cells = detail.occupied[k][i]
             rec.log(
                 f"world/drone_{i}/map",
-                rr.Boxes3D(centers=cells, half_sizes=[[cfg.grid_cell / 2] * 3],
+                rr.Boxes3D(centers=cells, half_sizes=[[cfg.planner.grid_cell / 2] * 3],
                            colors=[colours[i]], fill_mode="solid"),
             )  # fmt: skip
     if depth:

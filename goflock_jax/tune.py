@@ -41,7 +41,16 @@ from goflock_jax import geometry, native, scenarios, tune_estimators, tune_objec
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_params
 from goflock_jax.extras import require
-from goflock_jax.params import Config, make_params, params_to_dict, validate_config
+from goflock_jax.params import (
+    Config,
+    PlannerConfig,
+    config_settings,
+    make_config,
+    make_params,
+    params_to_dict,
+    validate_config,
+    with_settings,
+)
 from goflock_jax.sim import initial_perception
 from goflock_jax.types import (
     Params,
@@ -158,10 +167,10 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
     """The Config of tuning rollouts: scenario grid, horizon, no stop on collision (pass unless
     contact is set), the smooth temperature for the gradient method (exact form for ES, or
     when exact=True), and the kernels resolved once (``native.resolve``)."""
-    over = dict(s.config)
-    cell = over.get("grid_cell", Config.grid_cell)
-    if "grid_shape" not in over:
-        over["grid_shape"] = geometry.grid_shape_for_bounds(
+    over = config_settings(dict(s.config))
+    cell = over.get("planner.grid_cell", PlannerConfig.grid_cell)
+    if "planner.grid_shape" not in over:
+        over["planner.grid_shape"] = geometry.grid_shape_for_bounds(
             scenarios.SCENARIO_BOUNDS[s.scenario], cell
         )
     if exact is None:
@@ -175,8 +184,8 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
         t_max=float(s.t_max), collision_response=over.get("collision_response", "pass"),
         smooth_temperature=0.0 if exact else float(s.temperature),
     )  # fmt: skip
-    cfg = validate_config(dataclasses.replace(Config(), **over))
-    return dataclasses.replace(cfg, kernels=native.resolve(cfg.kernels))
+    cfg = validate_config(make_config(over))
+    return with_settings(cfg, kernels=native.resolve(cfg.kernels))
 
 
 def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[World, jax.Array]:
@@ -343,7 +352,7 @@ def tune(
             )  # fmt: skip
             jax.block_until_ready(val.maps)
     setup = time.perf_counter() - t0
-    cfg_exact = dataclasses.replace(cfg, smooth_temperature=0.0)
+    cfg_exact = with_settings(cfg, smooth_temperature=0.0)
     validator = None if val is None else Validator(settings, val, cfg_exact)
     runner = _tune_grad if settings.method == "grad" else _tune_es
     params, log, sims = runner(settings, cfg, initial, train, progress, log_path, t0, validator)

@@ -166,7 +166,7 @@ def test_soft_primitives_limits():
     assert np.isfinite(float(g)) and float(g) > 0
 
 
-# --- Readings of eqs. 1 and 5 (Config.eq5_gate, eq5_sides, eq1_scaling) ----------------------
+# --- Readings of eqs. 1 and 5 (Config.readings: eq5_gate, eq5_sides, eq1_scaling) ---------------
 
 NO_CLAMP = make_params(phi_max=100.0)
 

@@ -77,7 +77,8 @@ def test_baseline_keeps_w2_repulsion_and_eq5_along_w2():
     """Wall 1 m to +y (w2); neighbour 1 m to -y pushes +y toward the wall."""
     pos = [[0.0, 0, 0], [0, -1.0, 0]]
     pc = one_percept(w2=(0.0, 1.0, 0), w3=(1.0, 0.5, 0), w4=(1.0, 0, 0))
-    # Default (Config.baseline_eq5): eq. 5 along p̂(i-w2) projects the neighbour's ŷ push out;
+    # Default (Config.baselines.baseline_eq5): eq. 5 along p̂(i-w2) projects the neighbour's
+    # ŷ push out;
     # goal 6x̂ + w2: 12·(0.5/1.5)·(-ŷ) = -4ŷ; w3/w4 ignored.
     v5 = law("baseline")(P, view_of(pos, [pc, pc]))
     np.testing.assert_allclose(v5, [6.0, -4.0, 0.0], rtol=1e-5, atol=1e-5)

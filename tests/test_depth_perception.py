@@ -39,7 +39,7 @@ def test_percepts_finite_and_converged():
     for leaf in jax.tree_util.tree_leaves(pc):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert bool(converged)
-    assert state.log_odds.shape == (2, *CFG.map_shape)
+    assert state.log_odds.shape == (2, *CFG.depth.map_shape)
     assert np.any(np.asarray(state.log_odds[0]) > 0)  # the wall was mapped
 
 
@@ -56,8 +56,8 @@ def test_w2_close_to_exact_nearest_point(dy):
     # cell diagonal nearer, and within about a cell of the exact nearest point
     d_map = np.linalg.norm(w2 - p)
     assert d_map <= float(d_exact) + 1e-4
-    assert d_map >= float(d_exact) - CFG.grid_cell * 3**0.5
-    assert np.linalg.norm(w2 - np.asarray(exact)) < 1.5 * CFG.grid_cell
+    assert d_map >= float(d_exact) - CFG.planner.grid_cell * 3**0.5
+    assert np.linalg.norm(w2 - np.asarray(exact)) < 1.5 * CFG.planner.grid_cell
 
 
 def test_wall_blocks_goal_and_w1_goes_beside_it():
@@ -74,7 +74,7 @@ def test_wall_blocks_goal_and_w1_goes_beside_it():
     assert abs(w1[1]) > 2.0  # beside the wall (its half width is 2 m) ...
     assert w1[0] < 3.5  # ... not behind it
     # the obstacle points lie on the wall's near face
-    assert abs(float(pc.w2[0][0]) - 2.25) < CFG.grid_cell
+    assert abs(float(pc.w2[0][0]) - 2.25) < CFG.planner.grid_cell
 
 
 def test_masked_mode_removes_the_neighbour():
@@ -203,7 +203,7 @@ def test_camera_follows_a_rigid_body_attitude():
 
     state, _, _ = go(rots)
     walls = np.asarray(state.log_odds) > 0
-    x_cells = np.asarray(state.origin)[:, 0:1] + (np.arange(CFG.map_shape[0]) + 0.5) * 0.5
+    x_cells = np.asarray(state.origin)[:, 0:1] + (np.arange(CFG.depth.map_shape[0]) + 0.5) * 0.5
     in_wall = (x_cells > 2.0) & (x_cells < 3.3)  # cells covering the wall's x extent
     assert not walls[0][in_wall[0]].any()  # drone 0 looks along +y, away from the wall
     assert walls[1][in_wall[1]].any()  # drone 1 looks along +x, at it

@@ -63,7 +63,7 @@ BAD_ROLLOUTS = [
      r"World.starts has non-finite values"),
     (dict(cfg=dataclasses.replace(CFG, grid_shape=(8, 8, 6))), r"does not cover world"),
     (dict(params=raw_params(delta=2.5), cfg=DEPTH),
-     r"Params.delta = 2.5 m is more than Config.inflate_max_cells = 2 cells"),
+     r"Params.delta = 2.5 m is more than Config.planner.inflate_max_cells = 2 cells"),
 ]  # fmt: skip
 
 
@@ -124,7 +124,7 @@ def test_delta_beyond_the_bound_is_a_cli_error(tmp_path, capsys):
     args = ["run", "--perception", "depth", "--set", "delta=1.5", "--out", str(tmp_path / "d")]
     assert cli.main(args + ["--quiet", "--runs", "1"]) == 2
     err = capsys.readouterr().err
-    assert "Params.delta = 1.5" in err and "Config.inflate_max_cells = 2" in err
+    assert "Params.delta = 1.5" in err and "Config.planner.inflate_max_cells = 2" in err
     assert not (tmp_path / "d").exists()
 
 

@@ -72,6 +72,6 @@ def test_coerce_config_value():
     assert coerce_config_value("collision_response", "contact") == "contact"
     assert coerce_config_value("baseline_eq5", "false") is False
     assert coerce_config_value("grid_shape", "10,20,4") == (10, 20, 4)
-    with pytest.raises(ValueError, match="Config.path_steps"):
+    with pytest.raises(ValueError, match="Config.planner.path_steps"):
         coerce_config_value("path_steps", "4.5")
     assert np.isfinite(coerce_config_value("goal_radius", "3"))

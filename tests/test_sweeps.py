@@ -151,8 +151,8 @@ def test_a_sweep_file_with_worlds(tmp_path, world_file):
     )
     study = load_sweep(_write(tmp_path, text)).cells["a"].study
     assert study.scenario is None and study.world_files == (str(world_file),)
-    assert study.cfg.grid_shape == geometry.grid_shape_for_bounds(
-        world_lib.load_world(world_file).bounds, study.cfg.grid_cell
+    assert study.cfg.planner.grid_shape == geometry.grid_shape_for_bounds(
+        world_lib.load_world(world_file).bounds, study.cfg.planner.grid_cell
     )
 
 

@@ -30,11 +30,13 @@ from goflock_jax.cli import _parse_set, _split_settings
 from goflock_jax.experiment import Study, format_table, run_study
 from goflock_jax.params import (
     CONTROLLERS,
-    Config,
+    PlannerConfig,
     load_params,
+    make_config,
     make_params,
     params_to_dict,
     validate_config,
+    with_settings,
 )
 from goflock_jax.physics import make_physics, validate_physics
 
@@ -164,14 +166,16 @@ def _build_cell(
     physics_over.update(user_physics)
     cfg_over.update(user_cfg)
     if scenario is not None:
-        cfg_over.setdefault("grid_shape", scenarios.SCENARIO_GRID[scenario])
+        cfg_over.setdefault("planner.grid_shape", scenarios.SCENARIO_GRID[scenario])
     else:
-        cell_size = cfg_over.get("grid_cell", Config.grid_cell)
+        cell_size = cfg_over.get("planner.grid_cell", PlannerConfig.grid_cell)
         shapes = [
             geometry.grid_shape_for_bounds(world_lib.load_world(f).bounds, cell_size)
             for f in world_files
         ]
-        cfg_over.setdefault("grid_shape", tuple(max(s[i] for s in shapes) for i in range(3)))
+        cfg_over.setdefault(
+            "planner.grid_shape", tuple(max(s[i] for s in shapes) for i in range(3))
+        )
     n_runs = runs if runs is not None else spec.get("runs", top.get("runs"))
     if n_runs is None:
         raise ValueError(f"{where}: no runs (set runs = N at the top or in the cell)")
@@ -180,10 +184,10 @@ def _build_cell(
     try:
         gains = params_to_dict(load_params(base / spec["gains"])) if "gains" in spec else {}
         params = make_params(**{**gains, **param_over})
-        cfg = dataclasses.replace(Config(), **cfg_over)
+        cfg = make_config(cfg_over)
         physics = make_physics(**physics_over)
         for c in chosen:
-            validate_config(dataclasses.replace(cfg, controller=c), n_agents=agents)
+            validate_config(with_settings(cfg, controller=c), n_agents=agents)
         check_delta(params, cfg)
         validate_physics(physics, cfg)
     except (ValueError, TypeError) as err:
