@@ -48,7 +48,7 @@ from goflock_jax import (  # noqa: E402
     sim,
 )
 from goflock_jax import world as world_lib  # noqa: E402
-from goflock_jax.params import Config  # noqa: E402
+from goflock_jax.params import Config, make_config  # noqa: E402
 from goflock_jax.types import Params  # noqa: E402
 
 BUCKETS = (1, 2, 4, 9, 20, 40)
@@ -154,7 +154,7 @@ def random_gains(rng: np.random.Generator, cfg: Config) -> dict[str, float]:
 
 
 def group_config(perception: str, n_agents: int, t_max: float) -> Config:
-    return Config(
+    return make_config(
         perception=perception, grid_cell=CELL, grid_shape=GRID, t_max=t_max,
         n_neighbours=min(3, n_agents - 1),
     )  # fmt: skip

@@ -15,7 +15,6 @@ figure to quote.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 
@@ -23,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from goflock_jax import contact, geometry, scenarios, sim
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import make_config, make_params, with_settings
 
 
 def _best(fn, args, repeats):
@@ -44,8 +43,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     worlds = scenarios.scenario_batch("pillars", range(a.worlds))
     keys = jax.random.split(jax.random.PRNGKey(0), a.worlds)
-    base = dataclasses.replace(
-        Config(), controller="baseline", baseline_eq5=False, t_max=a.t_max,
+    base = make_config(controller="baseline", baseline_eq5=False, t_max=a.t_max,
         grid_shape=geometry.grid_shape_for_bounds(scenarios.SCENARIO_BOUNDS["pillars"]),
     )  # fmt: skip
     pos = worlds.starts + 0.01  # [B, M, 3]
@@ -66,7 +64,7 @@ def main(argv=None):
     out = {"worlds": a.worlds, "drones": int(pos.shape[1]), "t_max": a.t_max}
     geometry_times = {"pass": [], "contact": []}
     flight = {"pass": [], "contact": []}
-    cfgs = {r: dataclasses.replace(base, collision_response=r) for r in flight}
+    cfgs = {r: with_settings(base, collision_response=r) for r in flight}
     params = make_params()
     for _ in range(2):  # alternate, twice
         geometry_times["pass"].append(_best(plain, (worlds, pos), a.repeats))

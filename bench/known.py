@@ -65,7 +65,7 @@ from goflock_jax import (  # noqa: E402
     sim,
 )
 from goflock_jax.dynamics import point_mass_step  # noqa: E402
-from goflock_jax.params import Config, make_params  # noqa: E402
+from goflock_jax.params import Config, make_config, make_params, with_settings  # noqa: E402
 from goflock_jax.physics import PHYSICS_DEFAULTS as PHYSICS  # noqa: E402
 
 N_AGENTS = 9
@@ -89,7 +89,7 @@ def _timed(fn, *args):
 
 
 def config(scenario: str, t_max: float) -> Config:
-    return Config(grid_shape=scenarios.SCENARIO_GRID[scenario], t_max=t_max)
+    return make_config(grid_shape=scenarios.SCENARIO_GRID[scenario], t_max=t_max)
 
 
 def pipeline_rate(scenario: str, batch: int, t_max: float, devices: int) -> dict:
@@ -166,9 +166,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
 
 
 def dataclass_replace(cfg, **kw):
-    import dataclasses
-
-    return dataclasses.replace(cfg, **kw)
+    return with_settings(cfg, **kw)
 
 
 def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> dict:

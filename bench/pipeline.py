@@ -64,7 +64,6 @@ if ARGS is not None and ARGS.devices > 1:
         os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
     )
 
-import dataclasses  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -84,7 +83,7 @@ from goflock_jax import occupancy as occ_lib  # noqa: E402
 from goflock_jax import raycast_depth as rd  # noqa: E402
 from goflock_jax import world as world_lib  # noqa: E402
 from goflock_jax.dynamics import point_mass_step  # noqa: E402
-from goflock_jax.params import Config, make_params  # noqa: E402
+from goflock_jax.params import Config, make_config, make_params, with_settings  # noqa: E402
 from goflock_jax.physics import PHYSICS_DEFAULTS as PHYSICS  # noqa: E402
 
 N_AGENTS = 9
@@ -95,8 +94,8 @@ def maxrss_mib() -> float:
 
 
 def make_cfg(scenario: str, t_max: float) -> Config:
-    return dataclasses.replace(
-        Config(), perception="depth", t_max=t_max, grid_shape=scenarios.SCENARIO_GRID[scenario]
+    return make_config(
+        perception="depth", t_max=t_max, grid_shape=scenarios.SCENARIO_GRID[scenario]
     )
 
 
@@ -261,7 +260,7 @@ def bench_warm_start(scenario, batch, t_max):
     params = make_params(phi_max=2.0)
     res = {}
     for warm in (False, True):
-        cfg = dataclasses.replace(make_cfg(scenario, t_max), warm_start=warm)
+        cfg = with_settings(make_cfg(scenario, t_max), warm_start=warm)
         worlds = worlds_for(scenario, batch)
         keys = jnp.stack([jax.random.PRNGKey(i) for i in range(batch)])
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import make_config, make_params
 from goflock_jax.raycast_depth import Camera
 from goflock_jax.types import World
 
@@ -64,8 +63,7 @@ def rays_f64(camera):
 # --------------------------------------------------------------------------------------------
 
 DEPTH_CAM = Camera(width=16, height=12)
-DEPTH_CFG = dataclasses.replace(
-    Config(), perception="depth", camera=DEPTH_CAM, map_shape=(24, 24, 8), grid_cell=0.5,
+DEPTH_CFG = make_config(perception="depth", camera=DEPTH_CAM, map_shape=(24, 24, 8), grid_cell=0.5,
     grid_shape=(32, 24, 8), t_max=1.0, n_neighbours=1, path_steps=32, segment_samples=16,
 )  # fmt: skip
 DEPTH_PARAMS = make_params()

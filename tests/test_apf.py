@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from goflock_jax import apf, numerics, registry
-from goflock_jax.params import make_params
+from goflock_jax.params import make_config, make_params
 from goflock_jax.types import Percept
 
 P = make_params()  # φn=6, φg=6, φo=12, τ=3, σs=1.5, β=0.3, φmax=2
@@ -172,11 +172,8 @@ NO_CLAMP = make_params(phi_max=100.0)
 
 
 def _cfg(**kw):
-    import dataclasses
 
-    from goflock_jax.params import Config
-
-    return dataclasses.replace(Config(), **kw)
+    return make_config(**kw)
 
 
 def test_eq5_gate_hand_values():

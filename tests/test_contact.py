@@ -15,7 +15,7 @@ from goflock_jax import contact, geometry, metrics, scenarios, sim
 from goflock_jax import world as world_lib
 from goflock_jax.dynamics import make_dynamics, point_mass_step
 from goflock_jax.experiment import world_seed
-from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.params import make_config, make_params, validate_config, with_settings
 from goflock_jax.physics import make_physics, validate_physics
 from goflock_jax.types import replace
 
@@ -146,7 +146,7 @@ def test_surface_normals_are_finite_for_a_centre_exactly_on_a_face_or_far_away()
 
 # --- the simulator ---------------------------------------------------------------------------
 
-SMALL = dataclasses.replace(Config(), grid_shape=(24, 16, 6), grid_cell=1.0, t_max=6.0,
+SMALL = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=6.0,
                             n_neighbours=2, path_steps=24, controller="baseline",
                             baseline_eq5=False)  # fmt: skip
 
@@ -169,7 +169,7 @@ def responses():
     world, key = small_world(), jax.random.PRNGKey(0)
     out = {}
     for response in ("stop", "pass", "contact"):
-        cfg = dataclasses.replace(SMALL, collision_response=response)
+        cfg = with_settings(SMALL, collision_response=response)
         out[response] = (cfg, sim.rollout(PARAMS, cfg, world, key))
     return world, out
 
@@ -197,7 +197,7 @@ def test_contact_rollout_scan_equals_rollout_and_has_finite_gain_gradients(respo
     cfg, traj = out["contact"]
     scan = sim.rollout_scan(PARAMS, cfg, world, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(scan.pos), np.asarray(traj.pos))
-    smooth = dataclasses.replace(cfg, smooth_temperature=0.25)
+    smooth = with_settings(cfg, smooth_temperature=0.25)
 
     def loss(params):
         t = sim.rollout_scan(params, smooth, world, jax.random.PRNGKey(0))
@@ -210,11 +210,11 @@ def test_contact_rollout_scan_equals_rollout_and_has_finite_gain_gradients(respo
 
 def test_contact_needs_drone_radius_below_collision_radius():
     with pytest.raises(ValueError, match="drone_radius"):
-        validate_physics(make_physics(drone_radius=0.3), Config(collision_response="contact"))
+        validate_physics(make_physics(drone_radius=0.3), make_config(collision_response="contact"))
     with pytest.raises(ValueError, match=r"collision_response.*allowed.*'contact'"):
-        validate_config(dataclasses.replace(Config(), collision_response="bounce"))
+        validate_config(make_config(collision_response="bounce"))
     with pytest.raises(ValueError, match="replaced by Config.collision_response"):
-        dataclasses.replace(Config(), stop_on_collision=False)
+        make_config(stop_on_collision=False)
 
 
 # --- rigid bodies: the quadrotor twin (contact.project) and MJX (MuJoCo's contacts) ---------
@@ -223,7 +223,7 @@ def test_contact_needs_drone_radius_below_collision_radius():
 def fly_rigid(dynamics: str, ticks: int = 120):
     """One rigid-body drone under v_cmd = (1, 0.5, 0) m/s toward the wall of `fly`."""
     world = _world(boxes=[WALL], capacity=(2, 1, 1))  # a padded box: parked as a MuJoCo geom
-    cfg = dataclasses.replace(Config(), dynamics=dynamics, collision_response="contact")
+    cfg = make_config(dynamics=dynamics, collision_response="contact")
     v_cmd = jnp.array([[1.0, 0.5, 0.0]])
 
     @jax.jit
@@ -277,8 +277,7 @@ def test_eq5_less_baseline_in_pillar_fields_never_enters_a_pillar_and_flies_on(
     dynamics, seeds, t_max, layout
 ):
     worlds = scenarios.scenario_batch("pillars", seeds, layout=layout)
-    cfg = dataclasses.replace(
-        Config(), controller="baseline", baseline_eq5=False, collision_response="contact",
+    cfg = make_config(controller="baseline", baseline_eq5=False, collision_response="contact",
         dynamics=dynamics, t_max=t_max,
         grid_shape=geometry.grid_shape_for_bounds(scenarios.SCENARIO_BOUNDS["pillars"]),
     )  # fmt: skip

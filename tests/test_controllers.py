@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from goflock_jax import apf, controllers, registry
-from goflock_jax.params import CONTROLLERS, Config, make_params, validate_config
+from goflock_jax.params import (
+    CONTROLLERS,
+    BaselineConfig,
+    Config,
+    make_config,
+    make_params,
+    validate_config,
+    with_settings,
+)
 from goflock_jax.physics import make_physics
 from goflock_jax.types import Percept
 
@@ -43,7 +51,7 @@ def law(name):
 def test_every_config_name_has_a_law():
     assert set(CONTROLLERS) == set(registry.CONTROLLER_FUNCTIONS)
     for name in CONTROLLERS:
-        validate_config(Config(controller=name))
+        validate_config(make_config(controller=name))
 
 
 def test_config_validation_of_controller_constants():
@@ -52,7 +60,7 @@ def test_config_validation_of_controller_constants():
     with pytest.raises(ValueError, match="siphon_stuck_speed"):
         make_physics(siphon_stuck_speed=math.inf)
     with pytest.raises(ValueError, match="baseline_eq5"):
-        validate_config(Config(baseline_eq5="yes"))
+        validate_config(Config(baselines=BaselineConfig(baseline_eq5="yes")))
 
 
 # --- Baseline -------------------------------------------------------------------------------
@@ -83,7 +91,7 @@ def test_baseline_keeps_w2_repulsion_and_eq5_along_w2():
     v5 = law("baseline")(P, view_of(pos, [pc, pc]))
     np.testing.assert_allclose(v5, [6.0, -4.0, 0.0], rtol=1e-5, atol=1e-5)
     # Eq. 5 dropped with w3/w4: the neighbour's 12ŷ stays.
-    cfg = Config(baseline_eq5=False)
+    cfg = make_config(baseline_eq5=False)
     v = law("baseline")(P, view_of(pos, [pc, pc], cfg=cfg))
     np.testing.assert_allclose(v, [6.0, 8.0, 0.0], rtol=1e-5)
 
@@ -321,7 +329,7 @@ def test_eq5_readings_in_baseline_and_ablations():
     pos = [[0.0, 0, 0], [0, -5.0, 0]]
     pc = one_percept(w2=(0.0, 1.0, 0))
     for sides, want in (("both", [6, -4, 0]), ("obstacle-ward", [6, -16, 0])):
-        cfg = dataclasses.replace(Config(), eq5_sides=sides)
+        cfg = make_config(eq5_sides=sides)
         for name in ("baseline", "mcguire"):
             # goal visible for every agent: no siphon, so mcguire = baseline
             view = view_of(pos, [one_percept(w2=(0.0, 1.0, 0), goal_visible=True)] * 2, cfg=cfg)
@@ -338,7 +346,7 @@ def test_eq5_gate_in_ablation3():
     pos = [[0.0, 0, 0], [0, -1.0, 0]]
     pc = one_percept(w2=(0.0, 2.0, 0), w3=(1.0, 1.0, 0), w4=(1.0, 0, 0))
     for gate, want in (("obstacle", [6, 8, 0]), ("either", [6, -4, 0])):
-        view = view_of(pos, [pc] * 2, cfg=dataclasses.replace(Config(), eq5_gate=gate))
+        view = view_of(pos, [pc] * 2, cfg=make_config(eq5_gate=gate))
         np.testing.assert_allclose(law("ablation-3")(P, view), want, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(law("goflock")(P, view), want, rtol=1e-5, atol=1e-5)
 
@@ -349,7 +357,7 @@ def test_eq1_axis_scaling_in_controllers():
     pos = [[0.0, 0, 0], [0, -1.0, 0], [0, 4.0, 0], [-5.0, 0, 0]]
     p2 = make_params(phi_max=2.0)
     for scaling, want in (("axis", [-2, 2, 0]), ("norm", np.array([-6, 18, 0]) / 360**0.5 * 2)):
-        cfg = dataclasses.replace(Config(), eq1_scaling=scaling)
+        cfg = make_config(eq1_scaling=scaling)
         view = view_of(pos, [one_percept()] * 4, cfg=cfg)
         np.testing.assert_allclose(law("baseline")(p2, view), want, rtol=1e-5, atol=1e-6)
 
@@ -366,12 +374,12 @@ def test_rollout_default_is_the_texts_eq5_and_other_readings_differ():
         starts=[[3.0, -1.5, 3.0], [3.0, 1.5, 3.0], [5.0, 0.0, 3.0]],
         goal=[21.0, 0.0, 3.0], capacity=(1, 1, 1),
     )  # fmt: skip
-    base = dataclasses.replace(Config(), grid_shape=(24, 16, 6), grid_cell=1.0, t_max=5.0,
+    base = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=5.0,
                                n_neighbours=2, path_steps=24)  # fmt: skip
     key = jax.random.PRNGKey(0)
 
     def fly(**reading):
-        cfg = dataclasses.replace(base, **reading)
+        cfg = with_settings(base, **reading)
         return np.asarray(
             jax.jit(sim.rollout, static_argnums=1)(make_params(), cfg, world, key).pos
         )

@@ -1,7 +1,6 @@
 """Depth perception backend: finite Percepts, w2 against the exact geometry, a wall blocks the
 goal, drone masking, exact warm start, conservative inflation, batch = one at a time, rollout."""
 
-import dataclasses
 import itertools
 
 import jax
@@ -11,7 +10,7 @@ import pytest
 
 from goflock_jax import depth_perception, geometry, sim
 from goflock_jax import world as world_lib
-from goflock_jax.params import validate_config
+from goflock_jax.params import validate_config, with_settings
 from goflock_jax.physics import make_physics
 
 from helpers import DEPTH_CFG as CFG
@@ -83,7 +82,7 @@ def test_masked_mode_removes_the_neighbour():
     pos = world.starts
     images = {}
     for mode in ("invisible", "visible", "masked"):
-        cfg = dataclasses.replace(CFG, drone_visibility=mode)
+        cfg = with_settings(CFG, drone_visibility=mode)
         state = depth_perception.init(PARAMS, cfg, world, jax.random.PRNGKey(0))
         images[mode] = np.asarray(
             depth_perception.depth_images(cfg, world, state, pos, physics=RADIUS_03)[0]
@@ -98,7 +97,7 @@ def test_masked_mode_removes_the_neighbour():
 def test_masked_mode_keeps_the_obstacle_around_the_neighbour():
     starts = [[0.0, 0.0, 2.0], [1.5, 0.0, 2.0]]
     world = make([wall_box(x=4.0, half_width=3.0), far_box()], starts, [10.0, 0.0, 2.0])
-    cfg_m = dataclasses.replace(CFG, drone_visibility="masked")
+    cfg_m = with_settings(CFG, drone_visibility="masked")
     state = depth_perception.init(PARAMS, cfg_m, world, jax.random.PRNGKey(0))
     masked = np.asarray(
         depth_perception.depth_images(cfg_m, world, state, world.starts, physics=RADIUS_03)[0]
@@ -182,7 +181,7 @@ def test_config_validation():
     for field, bad in [("drone_visibility", "ghost"), ("heading", "up"), ("map_shape", (2, 8, 8)),
                        ("heading_gain", 0.0), ("recenter_margin", -1)]:  # fmt: skip
         with pytest.raises(ValueError, match=field):
-            validate_config(dataclasses.replace(CFG, **{field: bad}))
+            validate_config(with_settings(CFG, **{field: bad}))
 
 
 def test_camera_follows_a_rigid_body_attitude():

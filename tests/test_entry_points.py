@@ -14,11 +14,11 @@ import pytest
 
 from goflock_jax import checks, cli, experiment, sim, tune, tune_objective
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import Config, make_config, make_params, with_settings
 from goflock_jax.types import Params, replace
 
-CFG = Config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=2.0, n_neighbours=2, path_steps=24)
-DEPTH = dataclasses.replace(CFG, perception="depth", map_shape=(16, 16, 6))
+CFG = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=2.0, n_neighbours=2, path_steps=24)
+DEPTH = with_settings(CFG, perception="depth", map_shape=(16, 16, 6))
 KEY = jax.random.PRNGKey(0)
 TINY = ["--set", "t_max=2", "--set", "grid_cell=1.0", "--set", "path_steps=24", "--quiet"]
 
@@ -56,12 +56,12 @@ BAD_ROLLOUTS = [
     (dict(params=raw_params(tau=-1.0)), r"Params.tau = -1.0 is outside the allowed range"),
     (dict(params=raw_params(phi_o=float("nan"))), r"Params.phi_o"),
     (dict(params=raw_params(beta=4.0)), r"Params.beta .* smaller than tau"),
-    (dict(cfg=dataclasses.replace(CFG, n_neighbours=3)), r"Config.n_neighbours = 3 must be in"),
-    (dict(cfg=dataclasses.replace(CFG, nav_hz=-1.0)), r"Config.nav_hz"),
+    (dict(cfg=with_settings(CFG, n_neighbours=3)), r"Config.n_neighbours = 3 must be in"),
+    (dict(cfg=with_settings(CFG, nav_hz=-1.0)), r"Config.nav_hz"),
     (dict(world=moved(world(), 2, (12.0, 0.3, 3.0))), r"starts\[2\] .* overlaps an obstacle"),
     (dict(world=moved(world(), 2, (3.0, 1.0, float("inf")))),
      r"World.starts has non-finite values"),
-    (dict(cfg=dataclasses.replace(CFG, grid_shape=(8, 8, 6))), r"does not cover world"),
+    (dict(cfg=with_settings(CFG, grid_shape=(8, 8, 6))), r"does not cover world"),
     (dict(params=raw_params(delta=2.5), cfg=DEPTH),
      r"Params.delta = 2.5 m is more than Config.planner.inflate_max_cells = 2 cells"),
 ]  # fmt: skip

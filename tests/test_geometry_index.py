@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import geometry, perception, scenarios, sim
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import make_config, make_params, with_settings
 
 SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
 
@@ -93,7 +93,7 @@ def test_indexed_rasterisation_equals_exhaustive(world_and_index):
 def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, n):
     """A batch of known-map rollouts with the candidate index equals the exhaustive reference
     (every query over all padded primitives) bit for bit."""
-    cfg = Config(grid_shape=scenarios.SCENARIO_GRID[name], t_max=4.0)
+    cfg = make_config(grid_shape=scenarios.SCENARIO_GRID[name], t_max=4.0)
     params = make_params()
     worlds = scenarios.scenario_batch(name, range(40, 40 + n))
     keys = jax.random.split(jax.random.key(3), n)
@@ -113,8 +113,8 @@ def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, 
 @pytest.mark.parametrize("backend", ["gpu", "tpu", "cpu"])
 def test_scenario_loop_auto_is_vmap_on_accelerators(monkeypatch, backend):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    depth, known = Config(perception="depth"), Config(perception="known")
+    depth, known = make_config(perception="depth"), make_config(perception="known")
     assert sim.scenario_loop(known) == "vmap"
     assert sim.scenario_loop(depth) == ("map" if backend == "cpu" else "vmap")
     for loop in ("map", "vmap"):
-        assert sim.scenario_loop(dataclasses.replace(depth, scenario_loop=loop)) == loop
+        assert sim.scenario_loop(with_settings(depth, scenario_loop=loop)) == loop

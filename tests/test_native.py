@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import depth_perception, grid_astar, native
+from goflock_jax.params import with_settings
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler: pure-JAX path")
 
@@ -261,17 +262,16 @@ def test_rollout_same_with_native_and_xla_kernels(perception):
     """A flight past a wall with ``Config.kernels`` = "native" and = "xla": bit for bit the
     same trajectory (depth perception: every kernel; known map: the wavefront, descent and
     line of sight)."""
-    import dataclasses
 
     from goflock_jax import sim
 
     from helpers import DEPTH_CFG, DEPTH_PARAMS, DEPTH_STARTS, depth_world, far_box, wall_box
 
-    cfg = dataclasses.replace(DEPTH_CFG, t_max=2.0, perception=perception)
+    cfg = with_settings(DEPTH_CFG, t_max=2.0, perception=perception)
     world = depth_world([wall_box(x=3.0), far_box()], DEPTH_STARTS, [8.0, 0.5, 2.0])
 
     def fly(kernels):
-        c = dataclasses.replace(cfg, kernels=kernels)
+        c = with_settings(cfg, kernels=kernels)
         return jax.jit(lambda w, k: sim.rollout(DEPTH_PARAMS, c, w, k))(
             world, jax.random.PRNGKey(3)
         )

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import native
+from goflock_jax.params import make_config
 
 # A 6 x 6 x 3 all-free grid: the far corner is 2 cube diagonals + 3 face diagonals from (0,0,0).
 FAR_CORNER = 2 * np.sqrt(3) + 3 * np.sqrt(2)
@@ -166,11 +167,10 @@ def test_depth_study_is_the_same_without_the_kernels(tmp_path):
 def test_kernels_resolve_as_configured(monkeypatch):
     """Config.kernels: xla is always xla, auto is native exactly where the kernels load on the
     CPU backend, native elsewhere is a clear error, an unknown name is rejected."""
-    import dataclasses
 
     import jax
 
-    from goflock_jax.params import Config, validate_config
+    from goflock_jax.params import validate_config
 
     assert native.resolve("xla") == "xla"
     assert native.resolve("auto") == ("native" if native.available() else "xla")
@@ -179,7 +179,7 @@ def test_kernels_resolve_as_configured(monkeypatch):
     with pytest.raises(ValueError, match="kernels 'fast'"):
         native.resolve("fast")
     with pytest.raises(ValueError, match="Config.kernels"):
-        validate_config(dataclasses.replace(Config(), kernels="fast"))
+        validate_config(make_config(kernels="fast"))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert not native.available()
     assert native.resolve("auto") == "xla"

@@ -12,7 +12,7 @@ from packaging.requirements import Requirement
 
 import goflock_jax
 from goflock_jax import cli, extras
-from goflock_jax.params import Config, validate_config
+from goflock_jax.params import make_config, validate_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
@@ -93,7 +93,7 @@ def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
     for name in ("mujoco", "mujoco.mjx"):
         monkeypatch.setitem(sys.modules, name, None)  # import now raises ImportError
     with pytest.raises(extras.MissingExtra, match=r"pip install 'goflock_jax\[mjx\]'"):
-        validate_config(Config(dynamics="quadrotor"))
+        validate_config(make_config(dynamics="quadrotor"))
     args = ["run", "--dynamics", "mjx", "--runs", "1", "--quiet", "--out", str(tmp_path)]
     assert cli.main(args) == 2
     assert "goflock_jax[mjx]" in capsys.readouterr().err

@@ -1,6 +1,5 @@
 """Validation of gains and configuration: clear errors naming the field and range."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -10,6 +9,7 @@ from goflock_jax.params import (
     Config,
     coerce_config_value,
     load_params,
+    make_config,
     make_params,
     save_params,
     validate_config,
@@ -48,11 +48,11 @@ def test_config_checks():
     with pytest.raises(ValueError, match=r"n_neighbours = 3 must be in \[0, 2\]"):
         validate_config(Config(), n_agents=3)
     with pytest.raises(ValueError, match="perception_hz"):
-        validate_config(dataclasses.replace(Config(), perception_hz=7.0))
+        validate_config(make_config(perception_hz=7.0))
     with pytest.raises(ValueError, match="controller"):
-        validate_config(dataclasses.replace(Config(), controller="nope"))
+        validate_config(make_config(controller="nope"))
     with pytest.raises(ValueError, match="nav_hz"):
-        validate_config(dataclasses.replace(Config(), nav_hz=-30.0))
+        validate_config(make_config(nav_hz=-30.0))
     validate_config(Config(), n_agents=9)
 
 

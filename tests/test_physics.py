@@ -1,7 +1,6 @@
 """The traced physical model: validation, batches of different Physics equal their scenarios
 alone bit for bit, the defaults equal physics=None, and another value never recompiles."""
 
-import dataclasses
 import math
 
 import jax
@@ -11,11 +10,11 @@ import pytest
 
 from goflock_jax import cli, sim
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params, validate_config
+from goflock_jax.params import Config, make_config, make_params, validate_config, with_settings
 from goflock_jax.physics import PHYSICS_DEFAULTS, PHYSICS_RANGES, Physics, make_physics
 
 BOUNDS = [[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]]
-CFG = Config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=3.0, n_neighbours=2, path_steps=24)
+CFG = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=3.0, n_neighbours=2, path_steps=24)
 SINGLE = jax.jit(sim.rollout, static_argnums=1)
 
 
@@ -62,11 +61,11 @@ def test_physics_field_given_to_config_says_where_it_lives():
         with pytest.raises(ValueError, match=rf"{name} is a field of .*Physics"):
             Config(**{name: 1.0})
         with pytest.raises(ValueError, match="Physics"):
-            dataclasses.replace(Config(), **{name: 1.0})
+            make_config(**{name: 1.0})
 
 
 def test_drone_radius_below_collision_radius_under_contact():
-    cfg = dataclasses.replace(CFG, collision_response="contact")
+    cfg = with_settings(CFG, collision_response="contact")
     validate_config(cfg)
     w = small_world()
     with pytest.raises(ValueError, match=r"drone_radius = 0.3 must be below Config.collision_r"):
@@ -97,7 +96,7 @@ def test_batch_of_different_physics_equals_each_scenario_alone_bitwise():
     worlds = world_lib.stack_worlds([small_world(0.3), small_world(-0.5)])
     keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
     for loop in ("vmap", "map"):
-        cfg = dataclasses.replace(CFG, scenario_loop=loop)
+        cfg = with_settings(CFG, scenario_loop=loop)
         varied = make_physics(**VARIED)
         batched = sim.batch_rollout(make_params(), cfg, worlds, keys, physics=varied)
         for i in range(2):
@@ -163,7 +162,7 @@ def test_another_physics_value_does_not_recompile_a_batch_but_a_config_change_do
         run(make_params(), CFG, worlds, keys, physics=make_physics(
             max_yaw_rate=2.0, drone_radius=0.2, heading_gain=0.7, siphon_gain=2.0))  # fmt: skip
         assert run._cache_size() == size and counter.count == 0
-        run(make_params(), dataclasses.replace(CFG, t_max=2.0), worlds, keys)  # Config: compiles
+        run(make_params(), with_settings(CFG, t_max=2.0), worlds, keys)  # Config: compiles
         assert run._cache_size() == size + 1 and counter.count >= 1
     finally:
         counter.close()

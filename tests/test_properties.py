@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from goflock_jax import geometry, metrics, numerics, perception, registry
 from goflock_jax import raycast_depth as rd
 from goflock_jax import world as world_lib
-from goflock_jax.params import CONTROLLERS, Config, make_params
+from goflock_jax.params import CONTROLLERS, make_config, make_params
 from goflock_jax.types import Percept, Trajectory
 
 SETTINGS = settings(
@@ -157,7 +157,7 @@ def _finite(tree) -> bool:
 
 
 def _apf_value_and_grads(controller, temperature):
-    cfg = Config(controller=controller, n_neighbours=M - 1, smooth_temperature=temperature)
+    cfg = make_config(controller=controller, n_neighbours=M - 1, smooth_temperature=temperature)
 
     def speed2(params, pos, vel, percepts, goal):
         v = registry.flock_velocities(params, controller, M - 1, pos, vel, percepts, goal, cfg=cfg)
@@ -202,7 +202,7 @@ def test_apf_is_finite_on_degenerate_inputs(params, pos, w1, w2, w3, goal, varia
 
 CELL = 1.0
 BOUNDS = [[0.0, 0.0, 0.0], [12.0, 10.0, 6.0]]
-P_CFG = Config(grid_cell=CELL, grid_shape=(12, 10, 6), path_steps=16, segment_samples=8,
+P_CFG = make_config(grid_cell=CELL, grid_shape=(12, 10, 6), path_steps=16, segment_samples=8,
                n_neighbours=M - 1)  # fmt: skip
 CAMERA = rd.Camera(width=8, height=6, max_primitives=None)
 
@@ -292,7 +292,7 @@ def test_raycast_depth_has_no_nan(scene, yaw, pitch, which):
 # Metrics
 
 T = 6
-M_CFG = Config(nav_hz=30.0)
+M_CFG = make_config(nav_hz=30.0)
 
 
 @jax.jit

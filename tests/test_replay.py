@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from goflock_jax import cli, experiment, geometry, replay, video
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import make_config, make_params
 from goflock_jax.physics import make_physics
 from goflock_jax.raycast_depth import Camera
 
@@ -23,7 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 TINY = ["--set", "t_max=4", "--set", "n_neighbours=2", "--set", "grid_cell=1.0",
         "--set", "path_steps=24", "--set", "pos_noise_std=0.3", "--set", "vel_noise_std=0.2",
         "--quiet"]  # fmt: skip
-DEPTH_CFG = Config(
+DEPTH_CFG = make_config(
     perception="depth", camera=Camera(width=16, height=12), map_shape=(24, 24, 8),
     grid_shape=(48, 32, 12), t_max=2.0, n_neighbours=2, path_steps=24,
 )  # fmt: skip

@@ -9,12 +9,12 @@ import pytest
 
 from goflock_jax import metrics, sim
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params
+from goflock_jax.params import make_config, make_params, with_settings
 from goflock_jax.physics import make_physics
 
 # A small world: one tall box between 3 drones and the goal, on a coarse 24×16×6 grid.
 BOUNDS = [[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]]
-CFG = dataclasses.replace(Config(), grid_shape=(24, 16, 6), grid_cell=1.0, t_max=4.0,
+CFG = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=4.0,
                           n_neighbours=2, path_steps=24)  # fmt: skip
 
 
@@ -57,7 +57,7 @@ def test_batch_equals_one_at_a_time_bitwise(batch, batched_traj):
 
 def test_scenario_loops_agree_bitwise(batch, batched_traj):
     worlds, keys = batch
-    mapped = sim.batch_rollout(make_params(), dataclasses.replace(CFG, scenario_loop="map"),
+    mapped = sim.batch_rollout(make_params(), with_settings(CFG, scenario_loop="map"),
                                worlds, keys, physics=NOISY)  # fmt: skip
     for name in ("pos", "vel", "active", "min_interagent", "min_obstacle", "w1"):
         np.testing.assert_array_equal(
@@ -118,7 +118,7 @@ def test_scan_form_equals_while_form():
 
 def test_gradients_wrt_every_gain_finite_and_not_all_zero():
     """Loss: distance of the centroid to the goal plus a dispersion band, after 2 s."""
-    cfg = dataclasses.replace(CFG, t_max=2.0)
+    cfg = with_settings(CFG, t_max=2.0)
     w = world_lib.make_world(
         boxes=[{"center": [6.0, 0.2, 0.0], "size": [1.0, 3.0, 100.0], "yaw": 0.0}],
         bounds=BOUNDS, starts=[[3.0, -1.5, 3.0], [3.0, 1.0, 3.0], [4.4, 0.0, 3.0]],
@@ -142,7 +142,7 @@ def test_gradients_wrt_every_gain_finite_and_not_all_zero():
 def test_gain_gradients_through_rigid_body_dynamics_match_finite_differences(dynamics):
     """d loss / d (φg, φn, τ) through the quadrotor twin and through MJX, on a smooth case
     (no obstacle within σs, smooth surrogates on), against central differences."""
-    cfg = dataclasses.replace(CFG, t_max=1.0, dynamics=dynamics, smooth_temperature=0.3)
+    cfg = with_settings(CFG, t_max=1.0, dynamics=dynamics, smooth_temperature=0.3)
     w = world_lib.make_world(
         bounds=BOUNDS, starts=[[3.0, -2.0, 3.0], [3.0, 1.0, 3.0], [5.5, 0.0, 3.0]],
         goal=[21.0, 0.0, 3.0], capacity=(1, 1, 1),

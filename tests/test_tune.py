@@ -15,7 +15,13 @@ import pytest
 
 from goflock_jax import cli, tune, tune_estimators, tune_objective
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, load_params, make_params, validate_params
+from goflock_jax.params import (
+    load_params,
+    make_config,
+    make_params,
+    validate_params,
+    with_settings,
+)
 from goflock_jax.physics import broadcast_physics, make_physics
 from goflock_jax.types import Trajectory
 
@@ -27,7 +33,7 @@ from goflock_jax.types import Trajectory
 # max_accel is raised so the point mass's acceleration norm clip (a hard kink with no smooth
 # surrogate) never binds: with it binding, φmax's derivative differed from central
 # differences by ~30 % (the other six gains agreed within 0.2 %), see docs/tuning.md.
-CFG = Config(
+CFG = make_config(
     grid_cell=1.0, grid_shape=(24, 16, 6), path_steps=16, n_neighbours=2, perception_hz=1.0,
     t_max=1.0, collision_response="pass", smooth_temperature=0.25,
 )  # fmt: skip
@@ -96,7 +102,7 @@ def test_adam_decreases_the_smooth_objective(scenarios, estimator):
         tuned=tune_objective.TUNABLE, objective=OBJ,
         estimator=tune_estimators.Estimator(estimator, sigma=0.05),
     )  # fmt: skip
-    cfg = dataclasses.replace(CFG)
+    cfg = with_settings(CFG)
     result = tune.tune(settings, BASE, train=scenarios, progress=False, cfg=cfg)
     assert [r["step"] for r in result.log] == [0, 1, 2, 3]
     per_step = (
@@ -114,7 +120,7 @@ def test_evolution_strategies_run_on_the_exact_form(scenarios, method, tmp_path)
         method=method, n_scenarios=1, batch=1, steps=2, popsize=4, sigma=0.1, objective=OBJ,
         tuned=tune_objective.TUNABLE,
     )  # fmt: skip
-    cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
+    cfg = with_settings(CFG, smooth_temperature=0.0)
     result = tune.tune(settings, BASE, train=scenarios, progress=False, cfg=cfg)
     assert len(result.log) == 2 and result.simulations == 2 * (4 + 1) * 1
     assert all(np.isfinite(r["loss"]) and r["pop_best"] <= r["pop_mean"] for r in result.log)
@@ -215,7 +221,7 @@ def test_tuning_keeps_the_best_validated_gains(scenarios):
         method="cmaes", n_scenarios=1, batch=1, steps=3, popsize=4, sigma=0.5, objective=OBJ,
         tuned=tune_objective.TUNABLE, val_every=1,
     )  # fmt: skip
-    cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
+    cfg = with_settings(CFG, smooth_temperature=0.0)
     result = tune.tune(settings, BASE, train=scenarios, val=scenarios, progress=False, cfg=cfg)
     curve = result.validation["curve"]
     assert [c["step"] for c in curve] == [0, 1, 2, 3]  # every generation's mean and the final
@@ -240,7 +246,7 @@ def test_tuning_keeps_the_best_validated_gains(scenarios):
 
 def test_population_objective_is_one_batched_call(scenarios):
     zs = jnp.stack([SPACE.from_params(BASE)] * 5)
-    cfg = dataclasses.replace(CFG, smooth_temperature=0.0)
+    cfg = with_settings(CFG, smooth_temperature=0.0)
     terms = tune_objective.population_objective(zs, BASE, scenarios, cfg, OBJ, SPACE)
     assert terms.total.shape == (5,)
     assert np.allclose(terms.total, terms.total[0])
