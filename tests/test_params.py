@@ -7,7 +7,7 @@ import pytest
 
 from goflock_jax.params import (
     Config,
-    coerce_config_value,
+    config_settings,
     load_params,
     make_config,
     make_params,
@@ -66,12 +66,16 @@ def test_gains_file_round_trip(tmp_path):
         load_params(tmp_path / "bad.json")
 
 
-def test_coerce_config_value():
-    assert coerce_config_value("t_max", "12") == 12.0
-    assert coerce_config_value("path_steps", "40") == 40
-    assert coerce_config_value("collision_response", "contact") == "contact"
-    assert coerce_config_value("baseline_eq5", "false") is False
-    assert coerce_config_value("grid_shape", "10,20,4") == (10, 20, 4)
+def test_config_settings_parse_set_text():
+    values = config_settings(
+        {"t_max": "12", "path_steps": "40", "collision_response": "contact",
+         "baseline_eq5": "false", "grid_shape": "10,20,4", "camera.max_primitives": "none"}
+    )  # fmt: skip
+    assert values == {
+        "t_max": 12.0, "planner.path_steps": 40, "collision_response": "contact",
+        "baselines.baseline_eq5": False, "planner.grid_shape": (10, 20, 4),
+        "camera.max_primitives": None,
+    }  # fmt: skip
     with pytest.raises(ValueError, match="Config.planner.path_steps"):
-        coerce_config_value("path_steps", "4.5")
-    assert np.isfinite(coerce_config_value("goal_radius", "3"))
+        config_settings({"path_steps": "4.5"})
+    assert np.isfinite(config_settings({"goal_radius": "3"})["goal_radius"])
