@@ -2,7 +2,6 @@
 files are clear errors, outputs, resume, and the results page."""
 
 import csv
-import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -12,7 +11,7 @@ import pytest
 
 from goflock_jax import cli, geometry, metrics, scenarios
 from goflock_jax import world as world_lib
-from goflock_jax.params import Config, make_params, params_to_dict
+from goflock_jax.params import make_config, make_params, params_to_dict
 from goflock_jax.studies import report
 from goflock_jax.studies.sweep import load_sweep
 
@@ -76,15 +75,16 @@ def test_each_sweep_file_defines_the_studies_the_python_sweeps_did(name):
     sweep = load_sweep(SWEEPS / f"{name}.toml")
     assert sweep.name == name
     assert list(sweep.cells) == list(EXPECTED[name])
-    defaults_cfg, defaults_params = dataclasses.asdict(Config()), params_to_dict(make_params())
+    defaults_params = params_to_dict(make_params())
     for key, cell in sweep.cells.items():
         scenario, ctrls, agents, runs, seed, params, cfg = EXPECTED[name][key]
         s = cell.study
         assert (s.scenario, s.controllers, s.n_agents, s.runs, s.seed, s.world_files) == (
             scenario, ctrls, agents, runs, seed, ())  # fmt: skip
         assert s.chunk == 16
-        want_cfg = {**defaults_cfg, **cfg, "grid_shape": scenarios.SCENARIO_GRID[scenario]}
-        assert dataclasses.asdict(s.cfg) == want_cfg, key
+        # the flat settings above, grouped (test_config checks the grouping field by field)
+        want_cfg = make_config({**cfg, "grid_shape": scenarios.SCENARIO_GRID[scenario]})
+        assert s.cfg == want_cfg, key
         assert params_to_dict(s.params) == pytest.approx({**defaults_params, **params}), key
 
 
