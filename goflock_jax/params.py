@@ -506,6 +506,8 @@ def _coerce(label: str, field: dataclasses.Field, text):
             if str(text).lower() in ("0", "false", "no", "off"):
                 return False
             raise ValueError
+        if isinstance(text, bool):  # true/false is not a number (nor a name)
+            raise ValueError
         if isinstance(default, int):
             value = float(text)
             if value != int(value):
@@ -515,7 +517,10 @@ def _coerce(label: str, field: dataclasses.Field, text):
             return float(text)
         if isinstance(default, tuple):
             parts = text if isinstance(text, list | tuple) else str(text).split(",")
-            return tuple(int(p) for p in parts)
+            values = [float(p) for p in parts]
+            if any(v != int(v) for v in values):  # never round a cell count
+                raise ValueError
+            return tuple(int(v) for v in values)
         return str(text)
     except (TypeError, ValueError):
         raise ValueError(f"{label}: cannot read {text!r} as {type(default).__name__}") from None

@@ -82,6 +82,10 @@ def test_bad_names_say_where_to_look():
         Config(grid_shape=(8, 8, 4))
     with pytest.raises(ValueError, match=r"Config.planner.path_steps: cannot read"):
         make_config(path_steps="4.5")
+    with pytest.raises(ValueError, match=r"Config.planner.grid_shape: cannot read"):
+        make_config(grid_shape=(8.5, 8, 4))  # never rounded
+    with pytest.raises(ValueError, match=r"Config.depth.recenter_margin: cannot read True"):
+        make_config(recenter_margin=True)
 
 
 def test_ambiguous_bare_name(monkeypatch):
