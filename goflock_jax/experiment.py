@@ -37,7 +37,7 @@ from goflock_jax.params import (
     validate_params,
     with_settings,
 )
-from goflock_jax.physics import Physics, default_physics, physics_to_dict
+from goflock_jax.physics import PHYSICS_DEFAULTS, Physics, default_physics, physics_to_dict
 from goflock_jax.types import Params, World
 
 # collision_response says how the collision flags were counted: under "stop" the run ended at
@@ -287,8 +287,15 @@ def _resumable(description: dict) -> dict:
     (run r is the same whatever the total) and the kernels (native and xla give the same
     numbers bit for bit)."""
     same = {k: v for k, v in description.items() if k != "runs"}
-    # an older study.json wrote the config flat: compare it grouped, as written today
-    config = json.loads(json.dumps(dataclasses.asdict(make_config(same.get("config", {})))))
+    config = dict(same.get("config", {}))
+    # an older study.json held the physical model in its config, and wrote the config flat:
+    # compare both as written today
+    physics = {k: config.pop(k) for k in PHYSICS_DEFAULTS if k in config}
+    same["physics"] = {**physics, **same.get("physics", {})}
+    try:
+        config = json.loads(json.dumps(dataclasses.asdict(make_config(config))))
+    except ValueError:  # not a config of this version: a different study
+        pass
     same["config"] = {k: v for k, v in config.items() if k != "kernels"}
     return same
 

@@ -181,3 +181,11 @@ def test_resume_accepts_an_older_flat_study_json():
     assert experiment._resumable(changed) != experiment._resumable(new)
     other_kernels = {**old, "config": {**FLAT, "kernels": "native"}}
     assert experiment._resumable(other_kernels) == experiment._resumable(new)
+    # older still: the physical model inside the flat config
+    physics = {"drone_radius": 0.15, "max_accel": 6.0}
+    with_physics = {**new, "physics": physics}
+    older = {**old, "config": {**FLAT, **physics}}
+    assert experiment._resumable(older) == experiment._resumable(with_physics)
+    assert experiment._resumable({**older, "config": {**FLAT, "drone_radius": 0.2}}) != (
+        experiment._resumable(with_physics)
+    )
