@@ -189,7 +189,8 @@ CONFIG_GROUPS = {
 _BARE_GROUPS = ("planner", "depth", "baselines", "readings")
 
 
-# Removed Config fields → what replaces them (Config(...), dataclasses.replace and --set say so).
+# Removed Config fields → what replaces them (Config(...), make_config, with_settings and --set
+# say so).
 REMOVED_CONFIG_FIELDS = {
     "stop_on_collision": "Config.stop_on_collision was replaced by Config.collision_response, "
     f"one of {list(COLLISION_RESPONSES)} (stop_on_collision = true is 'stop', false is 'pass')",
