@@ -248,7 +248,7 @@ def test_readings_bad_names_raise():
     from goflock_jax.params import Config, validate_config
 
     for field in ("eq5_gate", "eq5_sides", "eq1_scaling", "start_formation", "pillars_layout"):
-        with pytest.raises(ValueError, match=f"Config.{field}"):
+        with pytest.raises(ValueError, match=f"Config.readings.{field}"):
             validate_config(_cfg(**{field: "bogus"}))
     validate_config(Config())
 
