@@ -36,6 +36,7 @@ import jax.numpy as jnp
 
 from goflock_jax.numerics import TINY, safe_norm, safe_unit
 from goflock_jax.params import READING_CHOICES, Config
+from goflock_jax.physics import default_physics
 from goflock_jax.types import Params, Percept, pytree_dataclass
 
 EQ5_GATES = READING_CHOICES["eq5_gate"]
@@ -254,8 +255,6 @@ def view_config(view: AgentView) -> Config:
 
 def view_physics(view: AgentView):
     """A view's Physics (the defaults for hand-built views without one)."""
-    from goflock_jax.physics import default_physics
-
     return default_physics() if view.physics is None else view.physics
 
 
