@@ -74,8 +74,11 @@ class Dynamics(NamedTuple):
 _HEADING_MIN_SPEED = 0.3  # m/s: below this a quadrotor keeps its yaw
 
 
-def tracking_noise(std, v_cmd: jax.Array, key: jax.Array) -> jax.Array:
-    """v_cmd + std·N(0, 1) per agent and axis; exactly v_cmd where std (traced) is 0."""
+def tracking_noise(std, v_cmd: jax.Array, key: jax.Array | None) -> jax.Array:
+    """v_cmd + std·N(0, 1) per agent and axis; exactly v_cmd where std (traced) is 0 or
+    without a key."""
+    if key is None:
+        return v_cmd
     noisy = v_cmd + std * jax.random.normal(key, v_cmd.shape, v_cmd.dtype)
     return jnp.where(std == 0.0, v_cmd, noisy)
 
