@@ -632,14 +632,18 @@ def commands_section(src: Source, lines: list[str]) -> None:
             continue
         mach = rec.get("machine", {})
         done = rec.get("finished", rec.get("studies", []))
+        runs = max(json.loads(f.read_text())["runs"] for f in (src.data / name).rglob("study.json"))
         lines.append(
-            f"| {name} | `{rec['command']}` | {len(done)} of {len(rec['studies'])} "
+            f"| {name} | `goflock sweep sweeps/{name}.toml --runs {runs} --resume` "
+            f"| {len(done)} of {len(rec['studies'])} "
             f"| {rec['wall_s_total'] / 60:.1f} min | {mach.get('cpu_count')} CPU cores, "
             f"{mach.get('backend')}, jax {mach.get('jax')} |"
         )
     lines += [
         "",
-        "Then `goflock report --results RESULTS` collects the summaries "
+        "Each `sweep.json` keeps the command as it ran (these sweeps ran through the Python "
+        "modules that the sweep files replaced; the files give the same runs.csv bit for bit, "
+        "docs/sweeps.md). Then `goflock report --results RESULTS` collects the summaries "
         "into docs/results/data/ and rewrites this page (`--data` alone rebuilds it from the "
         "committed summaries).",
         "",
