@@ -10,6 +10,17 @@ from goflock_jax import world as world_lib
 goflock_jax.use_all_cores()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _free_compiled_programs():
+    """Drop every compiled program after each test module: a long suite otherwise keeps
+    thousands of XLA executables (and their code mappings) alive in one process, where a
+    late compile crashed near the kernel's limit on memory mappings (vm.max_map_count)."""
+    yield
+    import jax
+
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="module")
 def world_file(tmp_path_factory):
     """A 24 m x 16 m world with one wall and three drones, saved as JSON (its path)."""
