@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 from goflock_jax import use_all_cores
@@ -20,53 +19,15 @@ from goflock_jax.params import (
     PERCEPTIONS,
     Config,
     PlannerConfig,
-    config_settings,
     load_params,
     make_config,
     make_params,
     params_to_dict,
 )
-from goflock_jax.physics import PHYSICS_DEFAULTS, make_physics
-from goflock_jax.types import PARAM_DEFAULTS
+from goflock_jax.physics import make_physics
+from goflock_jax.settings import parse_set, read_toml, split_settings
 
 DEFAULT_OUT = "results/run"
-
-
-def _split_settings(items: dict) -> tuple[dict, dict, dict]:
-    """Sort FIELD → value pairs into Params, Physics and Config overrides; the Config ones by
-    canonical name (``planner.grid_shape``, parsed: `params.config_settings`), so dotted and
-    bare names, and TOML tables of a group (``[config.planner]``), all work. Unknown names are
-    errors."""
-    params, physics, config = {}, {}, {}
-    for name, value in items.items():
-        if name in PARAM_DEFAULTS:
-            params[name] = value
-        elif name in PHYSICS_DEFAULTS:
-            physics[name] = value
-        else:
-            config[name] = value
-    return params, physics, config_settings(config)
-
-
-def _read_toml(path: str) -> dict:
-    data = tomllib.loads(Path(path).read_text())
-    flat = {}
-    for key, value in data.items():
-        if isinstance(value, dict) and key in ("params", "physics", "config"):
-            flat.update(value)
-        else:
-            flat[key] = value
-    return flat
-
-
-def _parse_set(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
-        name, value = item.split("=", 1)
-        out[name.strip()] = value.strip()
-    return out
 
 
 def add_parallel_options(parser) -> None:
@@ -225,9 +186,9 @@ def study_from_args(args):
     from goflock_jax import world as world_lib
     from goflock_jax.experiment import Study
 
-    settings = _read_toml(args.config) if args.config else {}
-    settings.update(_parse_set(args.set))
-    param_over, physics_over, cfg_over = _split_settings(settings)
+    settings = read_toml(args.config) if args.config else {}
+    settings.update(parse_set(args.set))
+    param_over, physics_over, cfg_over = split_settings(settings)
     physics = make_physics(**physics_over)
     base = params_to_dict(load_params(args.params)) if args.params else {}
     if args.speed is not None:
@@ -333,7 +294,7 @@ def tune_from_args(args):
     steps = args.steps if args.steps is not None else args.generations
     if steps is None:
         steps = tune.TuneSettings.steps
-    param_over, physics_over, cfg_over = _split_settings(_parse_set(args.set))
+    param_over, physics_over, cfg_over = split_settings(parse_set(args.set))
     if physics_over:  # tuning rollouts fly the default physical model
         raise ValueError(
             f"--set {sorted(physics_over)[0]}: goflock tune flies the default physical model "

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from goflock_jax import cli, experiment, replay
+from goflock_jax import experiment, replay, settings
 from goflock_jax.params import (
     CONFIG_GROUPS,
     BaselineConfig,
@@ -121,7 +121,7 @@ def test_toml_tables_and_flat_names(tmp_path):
         "[config.planner]\ngrid_shape = [8, 8, 4]\nwarm_start = false\n"
         "[config.camera]\nwidth = 96\n"
     )
-    params, physics, config = cli._split_settings(cli._read_toml(str(toml)))
+    params, physics, config = settings.split_settings(settings.read_toml(str(toml)))
     assert params == {"tau": 2.0} and physics == {"drone_radius": 0.1}
     assert make_config(config) == Config(
         t_max=5.0, nav_hz=30.0, camera=Camera(width=96),
@@ -129,7 +129,9 @@ def test_toml_tables_and_flat_names(tmp_path):
         depth=DepthConfig(map_shape=(24, 24, 8)), readings=ReadingsConfig(eq5_gate="either"),
     )  # fmt: skip
     # --set: a Physics field goes to Physics, Params to Params, the rest canonical
-    p, ph, c = cli._split_settings(cli._parse_set(["phi_max=2", "max_accel=5", "grid_cell=1"]))
+    p, ph, c = settings.split_settings(
+        settings.parse_set(["phi_max=2", "max_accel=5", "grid_cell=1"])
+    )
     assert (p, ph, c) == ({"phi_max": "2"}, {"max_accel": "5"}, {"planner.grid_cell": 1.0})
 
 

@@ -26,7 +26,6 @@ import jax
 from goflock_jax import geometry, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta
-from goflock_jax.cli import _parse_set, _split_settings
 from goflock_jax.experiment import Study, format_table, run_study
 from goflock_jax.params import (
     CONTROLLERS,
@@ -39,6 +38,7 @@ from goflock_jax.params import (
     with_settings,
 )
 from goflock_jax.physics import make_physics, validate_physics
+from goflock_jax.settings import parse_set, split_settings
 
 KIND = {str: "a string", int: "an integer", list: "a list", dict: "a table"}
 DEFAULT_CHUNK = 16  # scenarios per compiled batch (at most a cell's runs)
@@ -156,7 +156,7 @@ def _build_cell(
             raise ValueError(f"--controllers {','.join(controllers)}: this cell runs {chosen}")
         chosen = tuple(controllers)
     try:
-        param_over, physics_over, cfg_over = _split_settings(
+        param_over, physics_over, cfg_over = split_settings(
             _flatten_settings(spec.get("settings", {}))
         )
     except ValueError as err:
@@ -240,7 +240,7 @@ def load_sweep(
             raise ValueError(f"--cells {cells!r} matches no cell of {path}; cells: {list(specs)}")
     chosen = tuple(c.strip() for c in (controllers or "").split(",") if c.strip())
     try:
-        user = _split_settings(_parse_set(list(sets)))
+        user = split_settings(parse_set(list(sets)))
     except ValueError as err:
         raise ValueError(f"--set: {err}") from None
     built = {}
