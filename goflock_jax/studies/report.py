@@ -617,7 +617,8 @@ def commands_section(src: Source, lines: list[str]) -> None:
         "",
         "Each sweep is one seeded, resumable command, `goflock sweep sweeps/NAME.toml` "
         "(docs/sweeps.md; `--resume` continues an interrupted one; "
-        "`--runs N` changes the size, `--set FIELD=VALUE` any Params/Config field). Wall times "
+        "`--runs N` changes the size, `--set FIELD=VALUE` any Params, Physics or Config field). "
+        "Wall times "
         "from each sweep's `sweep.json` (summed over resumed sessions), measured on a 2-core "
         "machine shared with other work:",
         "",
