@@ -228,7 +228,7 @@ SWEEP = """
 runs = 2
 seed = 0
 chunk = 4
-cross = [["tiny"], ["pos_noise_std", "vel_noise_std"]]
+cross = [["tiny"], ["pos_noise_std", "vel_noise_std", "noise_at_accel"]]
 [parts.tiny]
 worlds = ["{world}"]
 controllers = ["goflock"]
@@ -237,6 +237,9 @@ settings = {{ t_max = 2.5, n_neighbours = 2, grid_cell = 1.0, path_steps = 24 }}
 vary = {{ pos_noise_std = [0.0, 1.0] }}
 [parts.vel_noise_std]
 vary = {{ vel_noise_std = [0.0, 0.3] }}
+[parts.noise_at_accel]
+vary = {{ pos_noise_std = [0.0, 1.0] }}
+settings = {{ max_accel = 5.0 }}
 """
 
 
@@ -246,17 +249,21 @@ def test_sweep_cells_vary_and_bad_keys_are_errors(world_file, tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(SWEEP.format(world=world_file))
     sweep = load_sweep(path)
-    assert list(sweep.cells) == ["tiny/pos_noise_std", "tiny/vel_noise_std"]  # cross
+    assert list(sweep.cells) == [  # cross
+        "tiny/pos_noise_std",
+        "tiny/vel_noise_std",
+        "tiny/noise_at_accel",
+    ]
     s = sweep.cells["tiny/pos_noise_std"].study
     assert s.vary == {"pos_noise_std": (0.0, 1.0)} and s.chunk == 4 and not s.randomize
     path.write_text(SWEEP.format(world=world_file).replace('[["tiny"], ', '["tiny", '))
     with pytest.raises(ValueError, match="cross = .* must be a list of lists of part names"):
         load_sweep(path)
-    path.write_text(SWEEP.format(world=world_file).replace('"vel_noise_std"]]', '"wind"]]'))
+    path.write_text(SWEEP.format(world=world_file).replace('"noise_at_accel"]]', '"wind"]]'))
     with pytest.raises(ValueError, match="cells.tiny/wind: parts: unknown part 'wind'"):
         load_sweep(path)
     path.write_text(SWEEP.format(world=world_file) + "randomize = { max_accel = [9, 3] }\n")
-    with pytest.raises(ValueError, match=r"cells.tiny/vel_noise_std: randomize max_accel: lo"):
+    with pytest.raises(ValueError, match=r"cells.tiny/noise_at_accel: randomize max_accel: lo"):
         load_sweep(path)
     path.write_text(SWEEP.format(world=world_file).replace("[0.0, 0.3]", "[0.0, -0.3]"))
     with pytest.raises(ValueError, match=r"vel_noise_std: Physics.vel_noise_std = -0.3"):
@@ -267,9 +274,9 @@ def test_sweep_cells_vary_and_bad_keys_are_errors(world_file, tmp_path):
 
 
 def test_the_robustness_page_of_a_tiny_sweep(world_file, tmp_path):
-    """A sweep of two factors (`studies.sweep.run_sweep`), then the page: its counts and
-    Wilson intervals against runs.csv and SciPy, a figure per factor, and the page rebuilt
-    from its data file alone."""
+    """A sweep of three cells (`studies.sweep.run_sweep`), then the page: its counts and
+    Wilson intervals against runs.csv and SciPy, a figure per factor, the cell that fixes
+    another Physics field as its own factor, and the page rebuilt from its data file alone."""
     from goflock_jax.studies import robustness
     from goflock_jax.studies.sweep import load_sweep, run_sweep
 
@@ -287,11 +294,16 @@ def test_the_robustness_page_of_a_tiny_sweep(world_file, tmp_path):
     robustness.write(results, path, page)
     text = page.read_text()
     data = json.loads((docs / "robustness" / "data.json").read_text())
-    for factor, values in (("pos_noise_std", ("0", "1")), ("vel_noise_std", ("0", "0.3"))):
-        assert (docs / "robustness" / f"{factor}.png").stat().st_size > 5_000
-        got = rows(results / f"tiny/{factor}" / "runs.csv")
+    cases = (
+        ("pos_noise_std", "pos_noise_std", "pos_noise_std", ("0", "1")),
+        ("vel_noise_std", "vel_noise_std", "vel_noise_std", ("0", "0.3")),
+        ("noise_at_accel", "pos_noise_std", "pos_noise_std @ max_accel=5", ("0", "1")),
+    )
+    for cell, field, factor, values in cases:
+        assert (docs / "robustness" / f"{factor.replace(' @ ', '@')}.png").stat().st_size > 5_000
+        got = rows(results / f"tiny/{cell}" / "runs.csv")
         for value in values:
-            mine = [r for r in got if r[factor] == value]
+            mine = [r for r in got if r[field] == value]
             k, n = sum(r["success"] == "True" for r in mine), len(mine)
             point = data["points"][f"tiny.json|{factor}|goflock|{value}"]
             assert (point["n"], point["successes"]) == (n, k)
@@ -299,7 +311,8 @@ def test_the_robustness_page_of_a_tiny_sweep(world_file, tmp_path):
             assert point["success_ci"] == pytest.approx([ci.low, ci.high], abs=1e-4)  # z = 1.96
             cs = np.array([float(r["CS"]) for r in mine])
             assert point["CS"]["mean"] == pytest.approx(cs.mean())
-    assert "2 runs per point" in text and "pos_noise_std" in text and "vel_noise_std" in text
+    assert "2 runs per point" in text and "## vel_noise_std (m/s)" in text
+    assert "## pos_noise_std (m)\n" in text and "## pos_noise_std (m) @ max_accel=5\n" in text
     robustness.write(None, path, page)  # from the data file alone
     assert page.read_text() == text
 

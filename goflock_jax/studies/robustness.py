@@ -12,6 +12,10 @@ factor (OUT's folder/robustness/FACTOR.png: success, CS and AV against the facto
 controller with its 95 % band, one row of panels per world) are then built from DATA alone,
 so every number on the page comes from that file. Nothing is specific to a factor: a new
 ``[cells."WORLD/FIELD"]`` block of the sweep file is a new figure.
+
+A factor is the varied field plus the cell's other Physics fields that are not at their
+defaults: a cell varying ``pos_noise_std`` with ``comm_hz = 10`` is the factor
+"pos_noise_std @ comm_hz=10", its own figure beside the plain "pos_noise_std".
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 
 from goflock_jax import metrics
 from goflock_jax.experiment import read_runs
-from goflock_jax.physics import PHYSICS_UNITS
+from goflock_jax.physics import PHYSICS_UNITS, default_physics, physics_to_dict
 from goflock_jax.studies.report import LABEL, wilson
 from goflock_jax.studies.sweep import _merge, cell_specs
 from goflock_jax.variation import value_text
@@ -48,6 +52,29 @@ def _cells(sweep_path: Path) -> dict[str, dict]:
     parts = top.get("parts", {})
     specs = cell_specs(str(sweep_path), top)
     return {key: _merge(key, parts, spec) for key, spec in specs.items()}
+
+
+def factor_label(field: str, physics: dict) -> str:
+    """The factor of a cell varying ``field`` whose other Physics fields are ``physics``
+    (study.json's): the field, then " @ " and every field not at its default."""
+    defaults = physics_to_dict(default_physics())
+    fixed = [
+        f"{k}={value_text(v)}"
+        for k, v in physics.items()
+        if k != field and k in defaults and np.float32(v) != np.float32(defaults[k])
+    ]
+    return field + (" @ " + ", ".join(fixed) if fixed else "")
+
+
+def factor_field(factor: str) -> str:
+    """The varied Physics field of a factor label."""
+    return factor.split(" @ ")[0]
+
+
+def figure_name(factor: str) -> str:
+    """The figure's file name of a factor: "pos_noise_std @ comm_hz=10" ->
+    "pos_noise_std@comm_hz=10.png" (no spaces or commas in the Markdown link)."""
+    return factor.replace(" @ ", "@").replace(", ", "+") + ".png"
 
 
 def point_key(world: str, factor: str, controller: str, value) -> str:
@@ -74,7 +101,8 @@ def collect(results: Path, sweep_path: Path) -> dict:
                 f"{folder}: a robustness cell varies exactly one Physics field (vary = {{ FIELD "
                 f"= [values] }}); this one varies {list(study.get('vary', {}))}"
             )
-        ((factor, values),) = study["vary"].items()
+        ((field, values),) = study["vary"].items()
+        factor = factor_label(field, study["physics"])
         world = study["scenario"] or ",".join(Path(f).name for f in study["world_files"])
         cfg = study["config"]
         data["cells"][key] = {
@@ -91,7 +119,7 @@ def collect(results: Path, sweep_path: Path) -> dict:
         for controller in study["controllers"]:
             for value in values:
                 mask = (cols["controller"] == controller) & (
-                    cols[factor].astype(np.float32) == np.float32(value)
+                    cols[field].astype(np.float32) == np.float32(value)
                 ) if cols else np.zeros(0, bool)  # fmt: skip
                 data["points"][point_key(world, factor, controller, value)] = _point(cols, mask)
     return data
@@ -129,8 +157,11 @@ def _series(data: dict, world: str, factor: str, controller: str, metric: str):
 
 
 def factor_text(factor: str) -> str:
-    unit = PHYSICS_UNITS.get(factor)
-    return f"{factor} ({unit})" if unit and unit != "1" else factor
+    """The factor's label with the varied field's unit: "pos_noise_std (m) @ comm_hz=10"."""
+    field, _, rest = factor.partition(" @ ")
+    unit = PHYSICS_UNITS.get(field)
+    text = f"{field} ({unit})" if unit and unit != "1" else field
+    return text + (f" @ {rest}" if rest else "")
 
 
 def figure(data: dict, factor: str, path: Path) -> None:
@@ -155,13 +186,14 @@ def figure(data: dict, factor: str, path: Path) -> None:
                     continue
                 (line,) = ax.plot(x, m, "o-", label=LABEL.get(controller, controller), ms=4)
                 ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
-            if factor in OPERATING_POINT:
+            if factor_field(factor) in OPERATING_POINT:
                 paper = "paper (UWB 0.5 m, 10 Hz)"
-                ax.axvline(OPERATING_POINT[factor], color="0.4", ls="--", lw=1, label=paper)
+                x = OPERATING_POINT[factor_field(factor)]
+                ax.axvline(x, color="0.4", ls="--", lw=1, label=paper)
             if metric == "success":
                 ax.set_ylim(-0.03, 1.03)
             ax.set_title(f"{world}: {metric}", fontsize=10)
-            ax.set_xlabel(factor_text(factor))
+            ax.set_xlabel(factor_text(factor_field(factor)))
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
@@ -228,9 +260,10 @@ def build(data: dict, figures: str) -> str:
         )
     lines.append("")
     for factor, values in data["factors"].items():
-        lines += [f"## {factor_text(factor)}", "", f"![{factor}]({figures}/{factor}.png)", ""]
+        image = f"![{factor}]({figures}/{figure_name(factor)})"
+        lines += [f"## {factor_text(factor)}", "", image, ""]
         lines += [
-            "| world | controller | " + factor + " | runs | success | CS | AV |",
+            "| world | controller | " + factor_field(factor) + " | runs | success | CS | AV |",
             "|---|---|---|---|---|---|---|",
         ]
         shown = []
@@ -262,7 +295,8 @@ def _change_text(world, controller, factor, first, last) -> str:
     apart = p1["success_ci"][1] < p0["success_ci"][0] or p0["success_ci"][1] < p1["success_ci"][0]
     return (
         f"- {world}, {LABEL.get(controller, controller)}: success {p0['successes']}/{p0['n']} at "
-        f"{factor} = {value_text(v0)}, {p1['successes']}/{p1['n']} at {value_text(v1)} "
+        f"{factor_field(factor)} = {value_text(v0)}, {p1['successes']}/{p1['n']} at "
+        f"{value_text(v1)} "
         f"({'intervals apart' if apart else 'intervals overlap: no difference shown'} at this "
         "run count)."
     )
@@ -290,7 +324,7 @@ def write(results, sweep, out, figures: bool = True) -> int:
         raise ValueError(f"{data_path}: no data; give --results DIR (a robustness sweep's --out)")
     data = json.loads(data_path.read_text())
     for factor in data["factors"] if figures else []:
-        figure(data, factor, folder / f"{factor}.png")
+        figure(data, factor, folder / figure_name(factor))
     page = build(data, folder.name)
     notes = out.parent / NOTES_FILE
     if notes.is_file():  # the hand-written reading of the committed run, after the numbers
