@@ -66,17 +66,18 @@ def _ticks(params, cfg, physics, world, key, carry):
     dynamics = make_dynamics(cfg, world, physics)
 
     def tick(state, t):
-        body, radio = state
-        pos, vel, radio, k_vel = sim.flock_view(cfg, physics, key, 0, t, body, radio)
+        body, radio, error = state
+        pos, vel, radio, k_vel, error = sim.flock_view(cfg, physics, key, 0, t, body, radio, error)
         v_cmd = registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, pos, vel, percepts, world.goal, cfg=cfg,
             physics=physics,
         )  # fmt: skip
         body = dynamics.step(body, v_cmd, k_vel)
         d = sim.min_pairwise_distance(body.pos) + sim.min_obstacle_distance(world, body.pos)
-        return (body, radio), d
+        return (body, radio, error), d
 
-    return jax.lax.scan(tick, (carry.body, carry.comm), jnp.arange(TICKS))[1]
+    state = (carry.body, carry.comm, carry.pose_error)
+    return jax.lax.scan(tick, state, jnp.arange(TICKS))[1]
 
 
 def main():

@@ -33,6 +33,9 @@ class Physics:
     max_yaw_rate        quadrotor/mjx: the yaw follows the velocity command at most this fast
                         (rad/s)
     pos_noise_std       std of the position each agent believes (m; paper's UWB: 0.5)
+    pos_noise_tau       correlation time of that position error (s): 0 draws it afresh at every
+                        use (white); > 0 makes it a first-order Gauss-Markov process per drone
+                        (a filtered estimate's slowly wandering error), stepped every tick
     vel_noise_std       std of the velocity tracking error (m/s; paper's drones: ~0.3)
     drone_radius        a drone is a sphere of this radius (m): its image under depth
                         perception, its body under collision_response = contact
@@ -79,6 +82,7 @@ class Physics:
     comm_hz: jax.Array
     comm_delay: jax.Array
     packet_loss: jax.Array
+    pos_noise_tau: jax.Array
 
 
 PHYSICS_DEFAULTS = dict(
@@ -86,7 +90,7 @@ PHYSICS_DEFAULTS = dict(
     vel_noise_std=0.0, drone_radius=0.15, heading_gain=0.5, heading_min_speed=0.3,
     siphon_gain=1.0, siphon_stuck_speed=0.5, vel_time_constant_spread=0.0, max_accel_spread=0.0,
     wind_speed=0.0, wind_direction=0.0, gust_std=0.0, gust_time_constant=2.0, wind_drag=0.3,
-    comm_hz=30.0, comm_delay=0.0, packet_loss=0.0,
+    comm_hz=30.0, comm_delay=0.0, packet_loss=0.0, pos_noise_tau=0.0,
 )  # fmt: skip
 
 # field → (lower, upper, lower inclusive, upper inclusive); upper may be inf (never inclusive).
@@ -111,6 +115,7 @@ PHYSICS_RANGES = {
     "comm_hz": (0.0, math.inf, False, False),
     "comm_delay": (0.0, math.inf, True, False),
     "packet_loss": (0.0, 1.0, True, False),
+    "pos_noise_tau": (0.0, math.inf, True, False),
 }
 
 # units of the fields (docs/config.md, study settings)
@@ -120,7 +125,7 @@ PHYSICS_UNITS = {
     "siphon_gain": "m/s", "siphon_stuck_speed": "m/s", "vel_time_constant_spread": "1",
     "max_accel_spread": "1", "wind_speed": "m/s", "wind_direction": "rad", "gust_std": "m/s",
     "gust_time_constant": "s", "wind_drag": "1/s",
-    "comm_hz": "Hz", "comm_delay": "s", "packet_loss": "1",
+    "comm_hz": "Hz", "comm_delay": "s", "packet_loss": "1", "pos_noise_tau": "s",
 }  # fmt: skip
 
 

@@ -266,7 +266,7 @@ def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
     # The inputs of the period's perception update, derived as sim._period derives them.
     period_key = jax.random.fold_in(key, k)
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
-    believed = sim._believed(physics, carry.body.pos, k_pose)
+    believed, pose_error = sim._believed(physics, cfg, carry.body.pos, carry.pose_error, k_pose)
     rot = getattr(carry.body, "rot", None)
     pstate, percepts, _ = perception.update_perception(
         params, cfg, world, carry.perception, believed, carry.body.vel, k_sense, rot, physics
@@ -275,17 +275,19 @@ def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
     pos_before = jnp.concatenate([carry.body.pos[None], records.pos[:-1]])
     vel_before = jnp.concatenate([carry.body.vel[None], records.vel[:-1]])
 
-    def command(radio, tick):
-        t, p, v = tick
+    def command(state, tick):
+        (radio, pose_error), (t, p, v) = state, tick
         body = replace(carry.body, pos=p, vel=v)
-        seen_pos, seen_vel, radio, _ = sim.flock_view(cfg, physics, period_key, k, t, body, radio)
-        return radio, registry.flock_velocities(
+        seen_pos, seen_vel, radio, _, pose_error = sim.flock_view(
+            cfg, physics, period_key, k, t, body, radio, pose_error
+        )
+        return (radio, pose_error), registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, seen_pos, seen_vel, percepts, world.goal,
             cfg=cfg, physics=physics,
         )  # fmt: skip
 
     ticks = jnp.arange(cfg.perception_period)
-    _, v_cmd = jax.lax.scan(command, carry.comm, (ticks, pos_before, vel_before))
+    _, v_cmd = jax.lax.scan(command, (carry.comm, pose_error), (ticks, pos_before, vel_before))
     extras = {"percept": percepts, "v_cmd": v_cmd}
     if cfg.perception == "depth":
         from goflock_jax import depth_perception

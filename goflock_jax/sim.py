@@ -43,6 +43,7 @@ from goflock_jax.types import Params, Percept, Trajectory, World, pytree_datacla
 
 _INIT_KEY_DATA = 2**31  # fold_in data of the perception init key (periods use 0, 1, ...)
 _DYNAMICS_KEY_DATA = 2**31 + 1  # ... of the dynamics init key (per-flight draws: docs/wind.md)
+_POSE_KEY_DATA = 2**31 + 2  # ... of the initial pose error (pos_noise_tau > 0)
 
 
 @pytree_dataclass
@@ -55,6 +56,7 @@ class _Carry:
     converged: jax.Array  # bool[]: every plan so far reached its fixed point
     surface: object  # contact.Surface at body.pos under kinematic contact, else None
     comm: object = None  # comm.CommState under comm_model "radio", else None
+    pose_error: object = None  # f32[M,3]: each drone's position error (pos_noise_tau > 0)
 
 
 @pytree_dataclass
@@ -119,6 +121,8 @@ def _initial_carry(
     radio = (
         comm.init(pos, body.vel, cfg.comm_buffer_ticks) if comm.uses_radio(cfg, physics) else None
     )
+    noise = jax.random.normal(jax.random.fold_in(key, _POSE_KEY_DATA), pos.shape, pos.dtype)
+    pose_error = jnp.where(physics.pos_noise_tau > 0.0, physics.pos_noise_std * noise, 0.0)
     return _Carry(
         body=body,
         done=jnp.array(False),
@@ -128,29 +132,46 @@ def _initial_carry(
         converged=jnp.array(True),
         surface=surf,
         comm=radio,
+        pose_error=pose_error,
     )
 
 
-def _believed(physics: Physics, pos: jax.Array, key: jax.Array) -> jax.Array:
-    """Positions as the agents measure them (UWB-like Gaussian noise of std pos_noise_std;
-    exactly pos where it is 0)."""
-    std = physics.pos_noise_std
-    return jnp.where(std == 0.0, pos, pos + std * jax.random.normal(key, pos.shape, pos.dtype))
+def _believed(physics: Physics, cfg: Config, pos, error, key, advance=True):
+    """(positions as the agents measure them f32[M,3], the pose error to carry f32[M,3]).
+
+    UWB-like Gaussian noise of std σ = pos_noise_std (exactly pos where σ = 0). With
+    pos_noise_tau τ = 0 it is drawn afresh with ``key`` (white; ``error`` passes through). With
+    τ > 0 each drone's error e follows a first-order Gauss-Markov process of stationary std σ,
+    stepped once per navigation tick dt: e' = a·e + σ·sqrt(1 - a²)·n, a = exp(-dt/τ)
+    (``advance`` False: the same tick's error again, for the tick after a perception update)."""
+    std, tau = physics.pos_noise_std, physics.pos_noise_tau
+    n = jax.random.normal(key, pos.shape, pos.dtype)
+    correlated = tau > 0.0
+    lag = (1.0 / cfg.nav_hz) / jnp.where(correlated, tau, 1.0)  # dt/τ (no 0/0 where τ = 0)
+    stepped = jnp.exp(-lag) * error + std * jnp.sqrt(-jnp.expm1(-2.0 * lag)) * n
+    error = jnp.where(correlated & advance, stepped, error)
+    # The white estimate keeps its own expression pos + σ·n (not pos + error): XLA then
+    # rounds it the same whether or not the correlated branch is beside it.
+    white = jnp.where(std == 0.0, pos, pos + std * n)
+    believed = jnp.where(correlated & (std != 0.0), pos + error, white)
+    return believed, error
 
 
-def flock_view(cfg: Config, physics: Physics, period_key, k, t, body, radio):
-    """What the laws see at tick t of period k: (pos, vel, radio', k_vel). pos/vel are the
-    shared table f32[M,3] of estimates (pose noise drawn with the tick's key) when radio is
-    None, else each receiver's table f32[M,M,3] after `comm.step` (radio' its new state);
-    k_vel is the tick's key of the velocity noise."""
+def flock_view(cfg: Config, physics: Physics, period_key, k, t, body, radio, pose_error):
+    """What the laws see at tick t of period k: (pos, vel, radio', k_vel, pose_error'). pos/vel
+    are the shared table f32[M,3] of estimates (pose noise drawn with the tick's key; the
+    correlated pose error steps here, except at t = 0: the period's perception update stepped
+    it) when radio is None, else each receiver's table f32[M,M,3] after `comm.step` (radio' its
+    new state); k_vel is the tick's key of the velocity noise."""
     tick_key = jax.random.fold_in(period_key, t)
     k_pos, k_vel = jax.random.split(tick_key)
-    pos, vel = _believed(physics, body.pos, k_pos), body.vel
+    pos, pose_error = _believed(physics, cfg, body.pos, pose_error, k_pos, advance=t > 0)
+    vel = body.vel
     if radio is not None:
         n = k * cfg.perception_period + t
         k_comm = jax.random.fold_in(tick_key, comm.COMM_KEY_DATA)  # the noise keys unchanged
         radio, pos, vel = comm.step(radio, n, pos, vel, physics, cfg, k_comm)
-    return pos, vel, radio, k_vel
+    return pos, vel, radio, k_vel, pose_error
 
 
 def _period(
@@ -169,22 +190,25 @@ def _period(
     period_key = jax.random.fold_in(key, k)
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
+    believed, pose_error = _believed(physics, cfg, carry.body.pos, carry.pose_error, k_pose)
     pstate, percepts, converged = perception.update_perception(
-        params, cfg, world, carry.perception, _believed(physics, carry.body.pos, k_pose),
-        carry.body.vel, k_sense, getattr(carry.body, "rot", None), physics,
+        params, cfg, world, carry.perception, believed, carry.body.vel, k_sense,
+        getattr(carry.body, "rot", None), physics,
     )  # fmt: skip
     converged = carry.converged & converged
     if may_be_done:
-        pstate, converged = _freeze(
-            carry.done, (carry.perception, carry.converged), (pstate, converged)
+        pstate, converged, pose_error = _freeze(
+            carry.done,
+            (carry.perception, carry.converged, carry.pose_error),
+            (pstate, converged, pose_error),
         )
     # The ticks carry no perception state: it is reattached once, after them.
-    carry = replace(carry, perception=None, converged=converged)
+    carry = replace(carry, perception=None, converged=converged, pose_error=pose_error)
     dynamics = make_dynamics(cfg, world, physics)
 
     def tick(c: _Carry, t):
-        seen_pos, seen_vel, radio, k_vel = flock_view(
-            cfg, physics, period_key, k, t, c.body, c.comm
+        seen_pos, seen_vel, radio, k_vel, pose_error = flock_view(
+            cfg, physics, period_key, k, t, c.body, c.comm, c.pose_error
         )
         v_cmd = registry.flock_velocities(
             params, cfg.controller, cfg.n_neighbours, seen_pos, seen_vel, percepts, world.goal,
@@ -200,7 +224,9 @@ def _period(
         collided = (min_inter < cfg.collision_radius) | (min_obs < cfg.collision_radius)
         arrived = jnp.all(safe_norm(pos - world.goal) < cfg.goal_radius)
         ended = arrived | (collided & (cfg.collision_response == "stop"))
-        stepped = _Carry(body, ended, min_inter, min_obs, c.perception, c.converged, surf, radio)
+        stepped = _Carry(
+            body, ended, min_inter, min_obs, c.perception, c.converged, surf, radio, pose_error
+        )
         new = _freeze(c.done, c, stepped)
         record = _Record(
             pos=new.body.pos, vel=new.body.vel, active=~c.done, min_interagent=new.min_interagent,

@@ -12,6 +12,7 @@ from goflock_jax import cli, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import Config, make_config, make_params, validate_config, with_settings
 from goflock_jax.physics import PHYSICS_DEFAULTS, PHYSICS_RANGES, Physics, make_physics
+from goflock_jax.types import replace
 
 BOUNDS = [[0.0, -8.0, 0.0], [24.0, 8.0, 6.0]]
 CFG = make_config(grid_shape=(24, 16, 6), grid_cell=1.0, t_max=3.0, n_neighbours=2, path_steps=24)
@@ -132,6 +133,65 @@ def test_zero_noise_equals_the_noise_free_flight_bitwise():
     assert not np.array_equal(np.asarray(quiet.pos), np.asarray(noisy.pos))
     other_key = SINGLE(make_params(), CFG, w, jax.random.PRNGKey(6))
     np.testing.assert_array_equal(np.asarray(quiet.pos), np.asarray(other_key.pos))
+
+
+def _pose_errors(physics, n_drones, n_ticks, key):
+    """Each tick's pose error as sim's ticks step it (f32[n_ticks, n_drones, 3]), from the
+    stationary initial error, at positions 0."""
+    pos = jnp.zeros((n_drones, 3))
+    k_init, k_ticks = jax.random.split(key)
+    e0 = physics.pos_noise_std * jax.random.normal(k_init, pos.shape)
+
+    def tick(e, k):
+        believed, e = sim._believed(physics, CFG, pos, e, k)
+        return e, believed
+
+    return jax.lax.scan(tick, e0, jax.random.split(k_ticks, n_ticks))[1]
+
+
+def test_correlated_pose_error_has_the_gauss_markov_statistics():
+    """pos_noise_tau > 0: the error has the stationary std σ and the autocorrelation
+    exp(-k·dt/τ) of a first-order Gauss-Markov process (analytic), and a tick that does not
+    advance repeats the error; τ = 0 is a fresh draw each tick (no correlation)."""
+    sigma, tau, dt = 0.5, 0.4, 1.0 / CFG.nav_hz
+    errs = np.asarray(_pose_errors(make_physics(pos_noise_std=sigma, pos_noise_tau=tau),
+                                   2000, 120, jax.random.PRNGKey(0)))  # fmt: skip
+    assert errs.std() == pytest.approx(sigma, rel=0.01)
+    for lag in (1, 6, 24):
+        r = np.mean(errs[lag:] * errs[:-lag]) / np.mean(errs * errs)
+        assert r == pytest.approx(math.exp(-lag * dt / tau), abs=0.01), lag
+    white = np.asarray(_pose_errors(make_physics(pos_noise_std=sigma), 2000, 30,
+                                    jax.random.PRNGKey(1)))  # fmt: skip
+    assert white.std() == pytest.approx(sigma, rel=0.02)
+    assert abs(np.mean(white[1:] * white[:-1]) / np.mean(white * white)) < 0.02
+    physics = make_physics(pos_noise_std=sigma, pos_noise_tau=tau)
+    pos, e = jnp.ones((4, 3)), jnp.full((4, 3), 0.3)
+    again, kept = sim._believed(physics, CFG, pos, e, jax.random.PRNGKey(2), advance=False)
+    np.testing.assert_array_equal(np.asarray(kept), np.asarray(e))
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(pos + e))
+
+
+def test_correlated_pose_noise_flies_and_without_noise_is_the_quiet_flight():
+    """A flight with a correlated pose error is finite and differs from the white one of the
+    same σ; with σ = 0 any τ is exactly the noise-free flight; d(loss)/dτ is finite at τ = 0."""
+    w, key = small_world(-0.5), jax.random.PRNGKey(5)
+    quiet = SINGLE(make_params(), CFG, w, key, physics=make_physics())
+    still = SINGLE(make_params(), CFG, w, key, physics=make_physics(pos_noise_tau=1.0))
+    np.testing.assert_array_equal(np.asarray(quiet.pos), np.asarray(still.pos))
+    white = SINGLE(make_params(), CFG, w, key, physics=make_physics(pos_noise_std=0.5))
+    slow = SINGLE(
+        make_params(), CFG, w, key, physics=make_physics(pos_noise_std=0.5, pos_noise_tau=1.0)
+    )
+    assert np.isfinite(np.asarray(slow.pos)).all()
+    assert not np.array_equal(np.asarray(white.pos), np.asarray(slow.pos))
+    base = make_physics(pos_noise_std=0.5)
+    grad = jax.grad(
+        lambda tau: jnp.sum(
+            sim._believed(replace(base, pos_noise_tau=tau), CFG, jnp.zeros((3, 3)),
+                          jnp.ones((3, 3)), jax.random.PRNGKey(0))[0]
+        )
+    )  # fmt: skip
+    assert np.isfinite(float(grad(0.0))) and np.isfinite(float(grad(0.5)))
 
 
 class CompileCounter:
