@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from goflock_jax.checks import is_concrete
+from goflock_jax.dynamics import resolve_noise
 from goflock_jax.params import Config
 from goflock_jax.physics import Physics, comm_delay_ticks, comm_interval_ticks, ideal_link
 from goflock_jax.types import pytree_dataclass
@@ -52,8 +53,10 @@ def uses_radio(cfg: Config, physics: Physics) -> bool:
 
 
 def resolve(cfg: Config, physics: Physics) -> Config:
-    """cfg with comm_model "ideal" or "radio" (`uses_radio`), for an entry point to pass on
-    as a static argument before it traces physics."""
+    """cfg with comm_model "ideal" or "radio" (`uses_radio`) and the per-tick noise draws
+    resolved (`dynamics.resolve_noise`), for an entry point to pass on as a static argument
+    before it traces physics."""
+    cfg = resolve_noise(cfg, physics)
     model = "radio" if uses_radio(cfg, physics) else "ideal"
     return cfg if cfg.comm_model == model else dataclasses.replace(cfg, comm_model=model)
 

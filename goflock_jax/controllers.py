@@ -217,12 +217,11 @@ def siphon_velocity(view: AgentView, gain: float, stuck_speed: float) -> jax.Arr
     k = view.neighbours.shape[0]
     if k == 0:
         return jnp.zeros(3, pos.dtype)
-    m = pos.shape[0]
     free = view.percepts.goal_visible
-    everyone = jax.vmap(lambda j: apf.nearest_neighbours(pos, j, k))(jnp.arange(m))
+    everyone = apf.flock_neighbours(pos, k)
     hops = hop_counts(free, everyone)
     mine = hops[view.neighbours]
-    # Neighbours come nearest first (top_k), so argmin picks the nearest on ties.
+    # Neighbours come nearest first (apf.k_smallest), so argmin picks the nearest on ties.
     best = jnp.argmin(mine)
     target = pos[view.neighbours[best]]
     p_i, v_i = pos[i], view.vel[i]

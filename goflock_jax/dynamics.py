@@ -23,11 +23,13 @@ Rigid-body quadrotors (``Config.dynamics`` = "quadrotor" or "mjx") live in `quad
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
@@ -128,10 +130,52 @@ def _dynamics_key(key: jax.Array | None, data: int) -> jax.Array | None:
     return None if key is None else jax.random.fold_in(key, data)
 
 
+NOISE_STD = {"pos": "pos_noise_std", "vel": "vel_noise_std", "gust": "gust_std"}
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def noise_drawn(cfg: Config) -> frozenset:
+    """The sources a rollout draws per tick under ``cfg.noise_draws`` ("auto", unresolved:
+    every one)."""
+    if cfg.noise_draws == "auto":
+        return frozenset(NOISE_STD)
+    return frozenset() if cfg.noise_draws == "none" else frozenset(cfg.noise_draws.split("+"))
+
+
+def resolve_noise(cfg: Config, physics: Physics) -> Config:
+    """cfg with ``noise_draws`` resolved for an entry point to pass on as a static argument:
+    "auto" draws a source unless its std is a concrete scalar 0 (a traced leaf: tuning's
+    gradient; an f32[B] leaf: --vary / --randomize, one value per scenario, always draw), so
+    that a std of 0 costs no random numbers. A std of 0 draws exactly nothing either way
+    (`_believed`, `point_mass_step`, `gust_step`), so the results are the same bit for bit.
+    An explicit choice that omits a source whose concrete std is not 0 is a ValueError."""
+
+    def skippable(name):
+        std = getattr(physics, NOISE_STD[name])
+        return _concrete(std) and np.ndim(std) == 0 and float(std) == 0.0
+
+    if cfg.noise_draws != "auto":
+        for name in sorted(set(NOISE_STD) - noise_drawn(cfg)):
+            std = getattr(physics, NOISE_STD[name])
+            if _concrete(std) and np.any(np.asarray(std) != 0):
+                raise ValueError(
+                    f"Config.noise_draws = {cfg.noise_draws!r} draws no {name} noise, but "
+                    f"Physics.{NOISE_STD[name]} = {np.asarray(std).tolist()} asks for it: use "
+                    "noise_draws = 'auto' or a choice that includes it"
+                )
+        return cfg
+    drawn = [name for name in NOISE_STD if not skippable(name)]
+    return dataclasses.replace(cfg, noise_draws="+".join(drawn) if drawn else "none")
+
+
 class Dynamics(NamedTuple):
     """init(pos f32[M,3], key=None) -> state; step(state, v_cmd f32[M,3], key) -> state (one
     nav tick). init's key draws what is fixed for a flight (the spread factors, the initial
     gust); step's key the tick's noise (tracking noise, the gust's kick); None: no draws.
+    Only the sources of ``cfg.noise_draws`` (`noise_drawn`) are drawn.
 
     Every state has ``.pos``, ``.vel`` (f32[M,3]) and ``.gust``; quadrotor states also ``.rot``.
     """
@@ -169,6 +213,14 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
     Wind (every model): the gust is held over a tick, then advanced by `gust_step`.
     """
     physics = default_physics() if physics is None else physics
+    drawn = noise_drawn(cfg)
+
+    def vel_key(key):  # the tick's key of the tracking noise (None: not drawn)
+        return key if "vel" in drawn else None
+
+    def gust_key(key):  # the key of the gust's draw (None: only its decay)
+        return _dynamics_key(key, _GUST_KEY_DATA) if "gust" in drawn else None
+
     if cfg.dynamics == "point":
 
         def init(pos, key=None):
@@ -180,7 +232,7 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
                 physics.vel_time_constant * spread_factors(
                     physics.vel_time_constant_spread, n, k_tau),
                 physics.max_accel * spread_factors(physics.max_accel_spread, n, k_accel),
-                initial_gust(physics, n, _dynamics_key(key, _GUST_KEY_DATA)),
+                initial_gust(physics, n, gust_key(key)),
             )  # fmt: skip
 
         def step(state, v_cmd, key):
@@ -190,9 +242,9 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
             push = physics.wind_drag * (mean_wind(physics) + state.gust)
             pos, vel = point_mass_step(
                 state.pos, state.vel, v_cmd, cfg.dt, state.vel_time_constant, state.max_accel,
-                physics.vel_noise_std, key, push,
+                physics.vel_noise_std, vel_key(key), push,
             )  # fmt: skip
-            gust = gust_step(state.gust, physics, cfg.dt, _dynamics_key(key, _GUST_KEY_DATA))
+            gust = gust_step(state.gust, physics, cfg.dt, gust_key(key))
             return PointMass(pos, vel, state.vel_time_constant, state.max_accel, gust)
 
         return Dynamics(init, step)
@@ -211,11 +263,11 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
 
     def quad_init(pos, key=None):
         state = quad.init_fn(pos)
-        gust = initial_gust(physics, pos.shape[0], _dynamics_key(key, _GUST_KEY_DATA))
+        gust = initial_gust(physics, pos.shape[0], gust_key(key))
         return replace(state, gust=gust)
 
     def quad_step(state, v_cmd, key):
-        v_cmd = tracking_noise(physics.vel_noise_std, v_cmd, key)
+        v_cmd = tracking_noise(physics.vel_noise_std, v_cmd, vel_key(key))
         moving = safe_norm(v_cmd[:, :2]) > _HEADING_MIN_SPEED
         # where() on the inputs too: arctan2's gradient at (0, 0) is NaN.
         heading = jnp.arctan2(
@@ -229,7 +281,7 @@ def make_dynamics(cfg: Config, world=None, physics: Physics | None = None) -> Dy
         # 1/nav_hz instead): for the default rates the float32 of rate·dt, as a constant rate gave
         step = physics.max_yaw_rate / jax.lax.optimization_barrier(jnp.float32(cfg.nav_hz))
         state = quad.step_fn(state, v_cmd, state.yaw_des + jnp.clip(error, -step, step), wind)
-        gust = gust_step(state.gust, physics, cfg.dt, _dynamics_key(key, _GUST_KEY_DATA))
+        gust = gust_step(state.gust, physics, cfg.dt, gust_key(key))
         return replace(state, gust=gust)
 
     return Dynamics(quad_init, quad_step)

@@ -146,6 +146,11 @@ class Config:
                         concrete Physics' link is ideal; the same numbers either way there)
     comm_buffer_ticks   radio: ring buffer capacity; the largest delay is comm_buffer_ticks - 1
                         ticks (16: 0.5 s at 30 Hz)
+    noise_draws         which per-tick random draws a rollout makes, one of NOISE_DRAWS: auto
+                        (those whose std, Physics' pos_noise_std / vel_noise_std / gust_std,
+                        is not a concrete scalar 0; all of them under traced or per-scenario
+                        Physics) | none | a "+"-joined list of pos, vel, gust. A std of 0
+                        draws exactly nothing, so the numbers are the same either way
     camera              depth camera (raycast_depth.Camera; default D435-like 64 x 48)
     planner             PlannerConfig: the planner's grid and loops
     depth               DepthConfig: depth perception's voxel maps
@@ -169,6 +174,7 @@ class Config:
     smooth_temperature: float = 0.0
     comm_model: str = "auto"
     comm_buffer_ticks: int = 16
+    noise_draws: str = "auto"
     camera: Camera = Camera()
     planner: PlannerConfig = PlannerConfig()
     depth: DepthConfig = DepthConfig()
@@ -305,10 +311,14 @@ def load_params(path: str | Path) -> Params:
 
 SCENARIO_LOOPS = ("auto", "vmap", "map")
 COMM_MODELS = ("auto", "ideal", "radio")
+# which per-tick noise a rollout draws (pos: pose noise, vel: tracking noise, gust: the gust's
+# kick); "auto" is resolved from the Physics by `dynamics.resolve_noise`
+NOISE_DRAWS = ("auto", "none", "pos", "vel", "gust", "pos+vel", "pos+gust", "vel+gust",
+               "pos+vel+gust")  # fmt: skip
 _CONFIG_CHOICES = {
     "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,
     "scenario_loop": SCENARIO_LOOPS, "collision_response": COLLISION_RESPONSES,
-    "kernels": KERNELS, "comm_model": COMM_MODELS,
+    "kernels": KERNELS, "comm_model": COMM_MODELS, "noise_draws": NOISE_DRAWS,
 }  # fmt: skip
 
 READING_CHOICES = {

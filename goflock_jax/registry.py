@@ -36,11 +36,12 @@ def flock_velocities(
     Config) and physics (traced Physics) reach the laws through ``AgentView``."""
     law = CONTROLLER_FUNCTIONS[controller]
 
-    def one(i, pos, vel):
-        nbrs = apf.nearest_neighbours(pos, i, n_neighbours)
+    def one(i, pos, vel, nbrs):
         return law(params, apf.AgentView(i, pos, vel, percepts, nbrs, goal, cfg, physics))
 
     agents = jnp.arange(pos.shape[0])
     if pos.ndim == 3:
-        return jax.vmap(one)(agents, pos, vel)
-    return jax.vmap(lambda i: one(i, pos, vel))(agents)
+        nbrs = jax.vmap(lambda i, p: apf.nearest_neighbours(p, i, n_neighbours))(agents, pos)
+        return jax.vmap(one)(agents, pos, vel, nbrs)
+    nbrs = apf.flock_neighbours(pos, n_neighbours)
+    return jax.vmap(lambda i, n: one(i, pos, vel, n))(agents, nbrs)

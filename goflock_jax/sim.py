@@ -35,7 +35,7 @@ import numpy as np
 from goflock_jax import comm, contact, geometry, perception, registry
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_keys, check_rollout
-from goflock_jax.dynamics import make_dynamics
+from goflock_jax.dynamics import make_dynamics, noise_drawn
 from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
 from goflock_jax.physics import Physics, broadcast_physics, default_physics
@@ -131,21 +131,31 @@ def _initial_carry(
     )
 
 
-def _believed(physics: Physics, pos: jax.Array, key: jax.Array) -> jax.Array:
+def _believed(physics: Physics, pos: jax.Array, key: jax.Array | None) -> jax.Array:
     """Positions as the agents measure them (UWB-like Gaussian noise of std pos_noise_std;
-    exactly pos where it is 0)."""
+    exactly pos where it is 0, or without a key: no draw)."""
+    if key is None:
+        return pos
     std = physics.pos_noise_std
     return jnp.where(std == 0.0, pos, pos + std * jax.random.normal(key, pos.shape, pos.dtype))
+
+
+def _pose_key(cfg: Config, key):
+    """key where ``cfg.noise_draws`` draws the pose noise, else None (`dynamics.noise_drawn`)."""
+    return key if "pos" in noise_drawn(cfg) else None
 
 
 def flock_view(cfg: Config, physics: Physics, period_key, k, t, body, radio):
     """What the laws see at tick t of period k: (pos, vel, radio', k_vel). pos/vel are the
     shared table f32[M,3] of estimates (pose noise drawn with the tick's key) when radio is
     None, else each receiver's table f32[M,M,3] after `comm.step` (radio' its new state);
-    k_vel is the tick's key of the velocity noise."""
+    k_vel is the tick's key of the dynamics' noise (None when ``cfg.noise_draws`` draws no
+    tick noise and there is no radio: then no key is derived at all)."""
+    if radio is None and not noise_drawn(cfg):
+        return body.pos, body.vel, None, None
     tick_key = jax.random.fold_in(period_key, t)
     k_pos, k_vel = jax.random.split(tick_key)
-    pos, vel = _believed(physics, body.pos, k_pos), body.vel
+    pos, vel = _believed(physics, body.pos, _pose_key(cfg, k_pos)), body.vel
     if radio is not None:
         n = k * cfg.perception_period + t
         k_comm = jax.random.fold_in(tick_key, comm.COMM_KEY_DATA)  # the noise keys unchanged
@@ -169,8 +179,9 @@ def _period(
     period_key = jax.random.fold_in(key, k)
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
+    believed = _believed(physics, carry.body.pos, _pose_key(cfg, k_pose))
     pstate, percepts, converged = perception.update_perception(
-        params, cfg, world, carry.perception, _believed(physics, carry.body.pos, k_pose),
+        params, cfg, world, carry.perception, believed,
         carry.body.vel, k_sense, getattr(carry.body, "rot", None), physics,
     )  # fmt: skip
     converged = carry.converged & converged

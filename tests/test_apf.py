@@ -127,6 +127,23 @@ def test_nearest_neighbours_matches_numpy():
         assert got == set(np.argsort(d)[:3].tolist())
 
 
+def test_neighbours_nearest_first_ties_to_lower_index_like_a_stable_sort():
+    """apf.k_smallest (argmin rounds) orders as NumPy's stable argsort: the order matters, the
+    law sums the neighbour terms in it. Integer grid positions make many exact ties."""
+    rng = np.random.default_rng(4)
+    for m, k in [(9, 3), (6, 5), (4, 0)]:
+        pos = rng.integers(-2, 3, size=(m, 3)).astype(np.float32)
+        table = np.asarray(jax.jit(apf.flock_neighbours, static_argnums=1)(pos, k))
+        one = jax.jit(jax.vmap(apf.nearest_neighbours, (None, 0, None)), static_argnums=2)
+        rows = one(pos, jnp.arange(m), k)
+        assert table.shape == (m, k) and table.dtype == np.int32
+        np.testing.assert_array_equal(np.asarray(rows), table)
+        for i in range(m):
+            d2 = np.sum((pos - pos[i]) ** 2, axis=1)
+            d2[i] = np.inf
+            np.testing.assert_array_equal(table[i], np.argsort(d2, kind="stable")[:k])
+
+
 @pytest.mark.parametrize("m", [1, 3])
 def test_flock_velocities_shapes_and_bound(m):
     rng = np.random.default_rng(m)

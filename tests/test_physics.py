@@ -155,16 +155,19 @@ def test_another_physics_value_does_not_recompile_a_batch_but_a_config_change_do
     worlds = world_lib.stack_worlds([small_world(0.3), small_world(-0.5)])
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     run = sim.batch_rollout
-    run(make_params(), CFG, worlds, keys, physics=make_physics(pos_noise_std=0.0))
+    # every noise source on (a std that is a concrete 0 skips its draws: another program)
+    noise = dict(pos_noise_std=0.1, vel_noise_std=0.1, gust_std=0.1)
+    run(make_params(), CFG, worlds, keys, physics=make_physics(**noise))
     size = run._cache_size()
     counter = CompileCounter()
     try:
-        run(make_params(), CFG, worlds, keys, physics=make_physics(pos_noise_std=0.5))
-        run(make_params(), CFG, worlds, keys, physics=make_physics(vel_time_constant=0.5))
-        run(make_params(), CFG, worlds, keys, physics=make_physics(
+        run(make_params(), CFG, worlds, keys, physics=make_physics(**{**noise,
+            "pos_noise_std": 0.5}))  # fmt: skip
+        run(make_params(), CFG, worlds, keys, physics=make_physics(**noise, vel_time_constant=0.5))
+        run(make_params(), CFG, worlds, keys, physics=make_physics(**noise,
             max_yaw_rate=2.0, drone_radius=0.2, heading_gain=0.7, siphon_gain=2.0))  # fmt: skip
-        run(make_params(), CFG, worlds, keys, physics=make_physics(
-            wind_speed=3.0, gust_std=0.5, max_accel_spread=0.2))  # fmt: skip
+        run(make_params(), CFG, worlds, keys, physics=make_physics(**{**noise,
+            "wind_speed": 3.0, "gust_std": 0.5, "max_accel_spread": 0.2}))  # fmt: skip
         assert run._cache_size() == size and counter.count == 0
         run(make_params(), with_settings(CFG, t_max=2.0), worlds, keys)  # Config: compiles
         assert run._cache_size() == size + 1 and counter.count >= 1
@@ -176,10 +179,12 @@ def test_study_with_another_set_physics_value_does_not_recompile(tmp_path):
     """`goflock run --set pos_noise_std=...` twice: the second study compiles nothing."""
     world = tmp_path / "w.json"
     world_lib.save_world(small_world(0.3), world)
+    # pose noise on in every study (a std that is a concrete 0 skips its draws: another program)
     args = ["run", "--world", str(world), "--runs", "2", "--chunk", "2", "--quiet",
             "--devices", "1", "--set", "t_max=2", "--set", "n_neighbours=2",
-            "--set", "grid_cell=1.0", "--set", "path_steps=24"]  # fmt: skip
-    assert cli.main(args + ["--out", str(tmp_path / "a"), "--set", "pos_noise_std=0"]) == 0
+            "--set", "grid_cell=1.0", "--set", "path_steps=24",
+            "--set", "pos_noise_std=0.2"]  # fmt: skip
+    assert cli.main(args + ["--out", str(tmp_path / "a")]) == 0
     counter = CompileCounter()
     try:
         for i, setting in enumerate(["pos_noise_std=0.5", "vel_time_constant=0.5"]):
