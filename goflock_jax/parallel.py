@@ -16,7 +16,6 @@ parts (see `experiment.run_study`). The processes meet at a barrier through JAX'
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -55,12 +54,16 @@ def padded_chunk(chunk: int, n_devices: int) -> int:
 def chunk_runner(cfg: Config, n_devices: int):
     """``(params, worlds, keys, physics=None) -> (RunMetrics, Trajectory)`` over a leading
     batch axis (size a multiple of n_devices), sharded over the first n_devices local devices;
-    each physics leaf a scalar or f32[B] (None: the defaults). One compile per (cfg, shapes)
-    and communication model (`comm.resolve`: the ideal link or the radio): the physics values
-    are traced."""
+    each physics leaf a scalar or f32[B] (None: the defaults). One compile per (cfg, shapes),
+    communication model and noise draws (`comm.resolve`: the ideal link or the radio, the
+    noise sources drawn): the physics values are traced."""
+
+    resolved = set()  # the static Configs flown (comm model and noise draws resolved)
 
     def compiled(physics):
-        return _compiled_chunk_runner(comm.resolve(cfg, physics), n_devices)
+        static = comm.resolve(cfg, physics)
+        resolved.add(static)
+        return _compiled_chunk_runner(static, n_devices)
 
     def run(params, worlds, keys, physics: Physics | None = None):
         physics = default_physics() if physics is None else physics
@@ -69,9 +72,8 @@ def chunk_runner(cfg: Config, n_devices: int):
         physics_rows = broadcast_physics(physics, np.shape(keys)[0])
         return compiled(physics)(params, physics_rows, worlds, keys)
 
-    def cache_size():  # compiles so far, both communication models
-        models = {dataclasses.replace(cfg, comm_model=m) for m in ("ideal", "radio")}
-        return sum(_compiled_chunk_runner(c, n_devices)._cache_size() for c in models)
+    def cache_size():  # compiles so far, every resolved Config
+        return sum(_compiled_chunk_runner(c, n_devices)._cache_size() for c in resolved)
 
     run._cache_size = cache_size
     return run
