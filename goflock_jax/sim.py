@@ -36,7 +36,7 @@ from goflock_jax import comm, contact, geometry, perception, registry
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_keys, check_rollout
 from goflock_jax.dynamics import make_dynamics, noise_drawn
-from goflock_jax.numerics import safe_norm
+from goflock_jax.numerics import TINY, safe_norm
 from goflock_jax.params import Config
 from goflock_jax.physics import Physics, broadcast_physics, default_physics
 from goflock_jax.types import Params, Percept, Trajectory, World, pytree_dataclass, replace
@@ -70,10 +70,16 @@ class _Record:
 
 
 def min_pairwise_distance(pos: jax.Array) -> jax.Array:
-    """Smallest distance between two rows of pos f32[M,3] (+inf when M = 1: no pair)."""
+    """Smallest distance between two rows of pos f32[M,3] (+inf when M = 1: no pair).
+
+    `safe_norm` of the smallest squared distance: the norm is a non-decreasing function of the
+    square (sqrt is correctly rounded), so this is the smallest norm bit for bit, one square
+    root instead of M²."""
     m = pos.shape[0]
-    d = safe_norm(pos[:, None, :] - pos[None, :, :])
-    return jnp.min(jnp.where(jnp.eye(m, dtype=bool), jnp.inf, d))
+    diff = pos[:, None, :] - pos[None, :, :]
+    sq = jnp.min(jnp.where(jnp.eye(m, dtype=bool), jnp.inf, jnp.sum(diff * diff, axis=-1)))
+    nonzero = sq > TINY  # as safe_norm
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
 def min_obstacle_distance(world: World, pos: jax.Array) -> jax.Array:
