@@ -172,8 +172,11 @@ def dataclass_replace(cfg, **kw):
     return with_settings(cfg, **kw)
 
 
-def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> dict:
-    """Drone-steps per second of the APF + point-mass tick alone, with a fixed Percept."""
+def floor_rate(
+    scenario: str, batch: int, devices: int, n_ticks: int = 300, rounds: int = 3
+) -> dict:
+    """Drone-steps per second of the APF + point-mass tick alone, with a fixed Percept (the
+    best of ``rounds`` timed calls: on a shared machine the least disturbed one)."""
     cfg = config(scenario, 20.0)
     params = make_params()
     worlds = scenarios.scenario_batch(scenario, range(batch))
@@ -204,7 +207,7 @@ def floor_rate(scenario: str, batch: int, devices: int, n_ticks: int = 300) -> d
         jax.shard_map(run_local, mesh=mesh, in_specs=P("s"), out_specs=P("s"), check_vma=False)
     )
     _timed(fn, pos0, worlds.goal, percepts)
-    _, wall = _timed(fn, pos0, worlds.goal, percepts)
+    wall = min(_timed(fn, pos0, worlds.goal, percepts)[1] for _ in range(rounds))
     steps = batch * N_AGENTS * n_ticks
     return {"batch": batch, "devices": devices, "drone_steps_per_second": steps / wall}
 
