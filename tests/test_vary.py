@@ -81,8 +81,10 @@ def test_a_sensitivity_sweep_of_four_values_compiles_once(swept):
 def test_vary_rows_equal_separate_set_rows_bit_for_bit(swept, world_file, tmp_path):
     out, _ = swept
     varied = rows(out / "runs.csv")
-    counter = ChunkRunnerCompiles()
+    counter = None
     try:
+        # a set std of 0 draws no pose noise: its own program (Config.noise_draws), compiled
+        # before the count; the varied study drew it in every row, and 0 · N(0, 1) is exact
         for value in ("0", "0.5", "1"):
             s = study(world_file, extra=["--set", f"pos_noise_std={value}"])
             experiment.run_study(s, tmp_path / value, progress=False)
@@ -90,8 +92,10 @@ def test_vary_rows_equal_separate_set_rows_bit_for_bit(swept, world_file, tmp_pa
             mine = [{k: v for k, v in r.items() if k != "pos_noise_std"}
                     for r in varied if r["pos_noise_std"] == value]  # fmt: skip
             assert mine == alone, value
+            counter = counter or ChunkRunnerCompiles()
     finally:
-        counter.close()
+        if counter is not None:
+            counter.close()
     assert counter.count == 0  # another value set: the same program
     summary = json.loads((out / "summary.json").read_text())
     assert [k for k in summary if "@" in k] == [f"goflock@pos_noise_std={v}" for v in
