@@ -266,7 +266,9 @@ def _detail_period(params, physics, cfg: Config, world: World, key, k, carry):
     # The inputs of the period's perception update, derived as sim._period derives them.
     period_key = jax.random.fold_in(key, k)
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
-    believed, pose_error = sim._believed(physics, cfg, carry.body.pos, carry.pose_error, k_pose)
+    believed, pose_error = sim._believed(
+        physics, cfg, carry.body.pos, carry.pose_error, sim._pose_key(cfg, k_pose)
+    )
     rot = getattr(carry.body, "rot", None)
     pstate, percepts, _ = perception.update_perception(
         params, cfg, world, carry.perception, believed, carry.body.vel, k_sense, rot, physics

@@ -35,8 +35,8 @@ import numpy as np
 from goflock_jax import comm, contact, geometry, perception, registry
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_keys, check_rollout
-from goflock_jax.dynamics import make_dynamics
-from goflock_jax.numerics import safe_norm
+from goflock_jax.dynamics import make_dynamics, noise_drawn
+from goflock_jax.numerics import TINY, safe_norm
 from goflock_jax.params import Config
 from goflock_jax.physics import Physics, broadcast_physics, default_physics
 from goflock_jax.types import Params, Percept, Trajectory, World, pytree_dataclass, replace
@@ -72,10 +72,16 @@ class _Record:
 
 
 def min_pairwise_distance(pos: jax.Array) -> jax.Array:
-    """Smallest distance between two rows of pos f32[M,3] (+inf when M = 1: no pair)."""
+    """Smallest distance between two rows of pos f32[M,3] (+inf when M = 1: no pair).
+
+    `safe_norm` of the smallest squared distance: the norm is a non-decreasing function of the
+    square (sqrt is correctly rounded), so this is the smallest norm bit for bit, one square
+    root instead of M²."""
     m = pos.shape[0]
-    d = safe_norm(pos[:, None, :] - pos[None, :, :])
-    return jnp.min(jnp.where(jnp.eye(m, dtype=bool), jnp.inf, d))
+    diff = pos[:, None, :] - pos[None, :, :]
+    sq = jnp.min(jnp.where(jnp.eye(m, dtype=bool), jnp.inf, jnp.sum(diff * diff, axis=-1)))
+    nonzero = sq > TINY  # as safe_norm
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
 def min_obstacle_distance(world: World, pos: jax.Array) -> jax.Array:
@@ -139,11 +145,14 @@ def _initial_carry(
 def _believed(physics: Physics, cfg: Config, pos, error, key, advance=True):
     """(positions as the agents measure them f32[M,3], the pose error to carry f32[M,3]).
 
-    UWB-like Gaussian noise of std σ = pos_noise_std (exactly pos where σ = 0). With
-    pos_noise_tau τ = 0 it is drawn afresh with ``key`` (white; ``error`` passes through). With
-    τ > 0 each drone's error e follows a first-order Gauss-Markov process of stationary std σ,
-    stepped once per navigation tick dt: e' = a·e + σ·sqrt(1 - a²)·n, a = exp(-dt/τ)
-    (``advance`` False: the same tick's error again, for the tick after a perception update)."""
+    UWB-like Gaussian noise of std σ = pos_noise_std (exactly pos where σ = 0, or without a
+    key: no draw). With pos_noise_tau τ = 0 it is drawn afresh with ``key`` (white; ``error``
+    passes through). With τ > 0 each drone's error e follows a first-order Gauss-Markov
+    process of stationary std σ, stepped once per navigation tick dt: e' = a·e + σ·sqrt(1 - a²)·n,
+    a = exp(-dt/τ) (``advance`` False: the same tick's error again, for the tick after a
+    perception update)."""
+    if key is None:
+        return pos, error
     std, tau = physics.pos_noise_std, physics.pos_noise_tau
     n = jax.random.normal(key, pos.shape, pos.dtype)
     correlated = tau > 0.0
@@ -157,15 +166,25 @@ def _believed(physics: Physics, cfg: Config, pos, error, key, advance=True):
     return believed, error
 
 
+def _pose_key(cfg: Config, key):
+    """key where ``cfg.noise_draws`` draws the pose noise, else None (`dynamics.noise_drawn`)."""
+    return key if "pos" in noise_drawn(cfg) else None
+
+
 def flock_view(cfg: Config, physics: Physics, period_key, k, t, body, radio, pose_error):
     """What the laws see at tick t of period k: (pos, vel, radio', k_vel, pose_error'). pos/vel
     are the shared table f32[M,3] of estimates (pose noise drawn with the tick's key; the
     correlated pose error steps here, except at t = 0: the period's perception update stepped
     it) when radio is None, else each receiver's table f32[M,M,3] after `comm.step` (radio' its
-    new state); k_vel is the tick's key of the velocity noise."""
+    new state); k_vel is the tick's key of the dynamics' noise (None when ``cfg.noise_draws``
+    draws no tick noise and there is no radio: then no key is derived at all)."""
+    if radio is None and not noise_drawn(cfg):
+        return body.pos, body.vel, None, None, pose_error
     tick_key = jax.random.fold_in(period_key, t)
     k_pos, k_vel = jax.random.split(tick_key)
-    pos, pose_error = _believed(physics, cfg, body.pos, pose_error, k_pos, advance=t > 0)
+    pos, pose_error = _believed(
+        physics, cfg, body.pos, pose_error, _pose_key(cfg, k_pos), advance=t > 0
+    )
     vel = body.vel
     if radio is not None:
         n = k * cfg.perception_period + t
@@ -190,7 +209,9 @@ def _period(
     period_key = jax.random.fold_in(key, k)
     # Tick keys use data 0..period-1; the perception update uses data `period`.
     k_pose, k_sense = jax.random.split(jax.random.fold_in(period_key, cfg.perception_period))
-    believed, pose_error = _believed(physics, cfg, carry.body.pos, carry.pose_error, k_pose)
+    believed, pose_error = _believed(
+        physics, cfg, carry.body.pos, carry.pose_error, _pose_key(cfg, k_pose)
+    )
     pstate, percepts, converged = perception.update_perception(
         params, cfg, world, carry.perception, believed, carry.body.vel, k_sense,
         getattr(carry.body, "rot", None), physics,
