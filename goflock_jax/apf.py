@@ -211,7 +211,10 @@ def soft_neighbour_weights(pos: jax.Array, i: jax.Array, k: int, temperature: fl
     d_others = jnp.where(jnp.arange(m) == i, jnp.inf, d)
     if k >= m - 1:
         return jnp.where(jnp.arange(m) == i, 0.0, 1.0)
-    ranked = jnp.sort(jax.lax.stop_gradient(d_others))
+    # The threshold moves with the distances (sort is continuous), and so does its gradient:
+    # as a constant it would make every weight fall as agent i moves away from the whole
+    # flock, a spurious feedback that grows ~25 % a tick over a flight (docs/tuning.md).
+    ranked = jnp.sort(d_others)
     d_mid = 0.5 * (ranked[k - 1] + ranked[k]) if k > 0 else ranked[0] - 1.0
     return jnp.where(jnp.arange(m) == i, 0.0, jax.nn.sigmoid((d_mid - d_others) / temperature))
 

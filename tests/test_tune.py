@@ -29,7 +29,7 @@ from goflock_jax.types import Trajectory
 # from the start positions, so it does not depend on the gains and the stop-gradient policy
 # (docs/architecture.md) loses nothing; the rollout is then a smooth function of every gain at
 # T > 0.
-# |N| = M - 1: the soft neighbour weights are all 1 (their threshold d_mid is stop-gradient).
+# |N| = M - 1: the soft neighbour weights are all 1 (tests/test_tune_grad.py has |N| < M - 1).
 # max_accel is raised so the point mass's acceleration norm clip (a hard kink with no smooth
 # surrogate) never binds: with it binding, φmax's derivative differed from central
 # differences by ~30 % (the other six gains agreed within 0.2 %), see docs/tuning.md.
