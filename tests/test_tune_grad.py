@@ -15,6 +15,7 @@ from goflock_jax import apf, tune, tune_objective
 from goflock_jax import world as world_lib
 from goflock_jax.params import make_config, make_params
 from goflock_jax.physics import broadcast_physics, make_physics
+from goflock_jax.types import Percept
 
 
 def test_soft_neighbour_weights_jacobian_matches_central_differences():
@@ -32,6 +33,36 @@ def test_soft_neighbour_weights_jacobian_matches_central_differences():
     fd = (np.asarray(moved(pos + steps)) - np.asarray(moved(pos - steps))).T / (2 * h)
     assert np.max(np.abs(jac)) > 0.1  # the weights around the threshold do move
     np.testing.assert_allclose(jac, fd, atol=2e-3 * np.max(np.abs(fd)))
+
+
+def test_flock_velocity_jacobian_with_soft_selection_matches_central_differences():
+    # one navigation tick's APF commands of 9 drones (|N| = 3 < M - 1: soft selection), goal
+    # in sight, no obstacle sensed: a smooth function of the positions
+    m, temperature = 9, 0.25
+    cfg = make_config(n_neighbours=3, smooth_temperature=temperature)
+    rng = np.random.default_rng(5)
+    pos = jnp.asarray(rng.uniform(-4.0, 4.0, (m, 3)) * [1.0, 1.0, 0.3] + [0, 0, 3], jnp.float32)
+    goal = jnp.asarray([20.0, 1.0, 3.0], jnp.float32)
+    far = jnp.full((m, 3), 1e3, jnp.float32)
+    percepts = Percept(w1=jnp.broadcast_to(goal, (m, 3)), w2=far, w3=far, w4=far,
+                       goal_visible=jnp.ones(m, bool))  # fmt: skip
+    params = make_params()
+
+    def commands(p):
+        def one(i):
+            view = apf.AgentView(i, p, jnp.zeros_like(p), percepts, jnp.zeros(3, jnp.int32), goal,
+                                 cfg=cfg)  # fmt: skip
+            return apf.goflock_law(params, view)
+
+        return jax.vmap(one)(jnp.arange(m))
+
+    jac = np.asarray(jax.jit(jax.jacfwd(commands))(pos)).reshape(m * 3, m * 3)
+    h = 1e-3
+    steps = h * jnp.eye(m * 3, dtype=jnp.float32).reshape(-1, m, 3)
+    moved = jax.jit(jax.vmap(commands))
+    fd = (np.asarray(moved(pos + steps)) - np.asarray(moved(pos - steps))).reshape(m * 3, -1).T
+    fd = fd / (2 * h)
+    np.testing.assert_allclose(jac, fd, atol=5e-3 * np.max(np.abs(fd)))
 
 
 # A 9-drone flock in open space (the one box is more than 4 m from every path), goal in sight:
@@ -62,18 +93,23 @@ def test_pathwise_gradient_of_a_flock_with_soft_selection_matches_central_differ
         worlds, keys, maps, broadcast_physics(make_physics(max_accel=1000.0), 1)
     )
 
-    def value_and_grad(z):
-        (value, terms), grad = tune_objective.objective_and_grad(
-            z, base, batch, FLOCK_CFG, objective, FLOCK_SPACE
-        )
-        return float(value), np.asarray(grad), terms
+    def loss(z):
+        params = FLOCK_SPACE.to_params(z, base)
+        return tune_objective.batch_objective(
+            params, FLOCK_CFG, objective, batch.worlds, batch.keys, batch.maps,
+            physics=batch.physics,
+        ).total  # fmt: skip
 
+    # forward mode: one compile serves the derivatives and the differences' values
+    value_and_slope = jax.jit(lambda z, t: jax.jvp(loss, (z,), (t,)))
     z0 = FLOCK_SPACE.from_params(base)
-    _, grad, terms = value_and_grad(z0)
-    assert float(terms.obstacle) == 0.0  # open space: no obstacle term
+    eye = jnp.eye(z0.shape[0], dtype=jnp.float32)
     h = 1e-2
     for i, name in enumerate(FLOCK_SPACE.tuned):
-        fd = (value_and_grad(z0.at[i].add(h))[0] - value_and_grad(z0.at[i].add(-h))[0]) / (2 * h)
+        slope = float(value_and_slope(z0, eye[i])[1])
+        up = float(value_and_slope(z0 + h * eye[i], eye[i])[0])
+        down = float(value_and_slope(z0 - h * eye[i], eye[i])[0])
+        fd = (up - down) / (2 * h)
         assert abs(fd) > 1e-3, (name, fd)
         # with the threshold held constant: τ 4.7 % and β 29 % off
-        assert abs(grad[i] - fd) <= 0.02 * abs(fd), (name, grad[i], fd)
+        assert abs(slope - fd) <= 0.02 * abs(fd), (name, slope, fd)
