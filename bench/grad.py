@@ -70,8 +70,15 @@ def markdown_table(result: dict) -> str:
     lines = [head, "|" + "---|" * (len(gains) + 3)]
     fd = result["variants"]["pathwise"]["per_gain"]
     for step in st["fd_steps"]:
-        cells = " | ".join(f"{fd[g][f'fd_h{step}']:+.3f}" for g in gains)
+        cells = " | ".join(f"{fd[g][f'fd_h{step}']:+.4f}" for g in gains)
         lines.append(f"| central differences, h = {step} | {cells} | – | {2 * len(gains)} |")
+    unc = result.get("fd_uncertainty")
+    if unc:  # the scenarios' spread: how well a batch of this size pins the derivative down
+        b = st["scenarios"]
+        for step in st["fd_steps"]:
+            cells = " | ".join(f"±{unc[g][f'se_h{step}']:.4f}" for g in gains)
+            label = f"standard error of the above ({b} scenarios), h = {step}"
+            lines.append(f"| {label} | {cells} | – | – |")
     for name, row in result["variants"].items():
         cells = []
         for g in gains:
@@ -93,9 +100,12 @@ def main(argv=None) -> int:
     ap.add_argument("--temperature", type=float, default=tune.TuneSettings.temperature)
     ap.add_argument("--tune", default="phi_n,phi_g,phi_o,sigma_s,beta")
     ap.add_argument("--steps", default="0.1,0.3", help="finite-difference steps h in z")
-    ap.add_argument("--sigma", type=float, default=tune_estimators.Estimator.sigma)
+    ap.add_argument("--sigma", type=float, default=tune_estimators.BENCH_SIGMA,
+                    help="σ of the smoothed-orth-R and smoothed-gauss variants")  # fmt: skip
     ap.add_argument("--directions", type=int, default=4, help="orthogonal sets (max)")
     ap.add_argument("--pairs", type=int, default=10, help="i.i.d. Gaussian antithetic pairs")
+    ap.add_argument("--extra-sigma", type=float, action="append", default=[],
+                    help="also smoothed-orth-R at this σ (smoothed-orth-R-sigmaS)")  # fmt: skip
     ap.add_argument("--truncate", type=float, default=tune_estimators.Estimator.truncate_s)
     ap.add_argument("--tolerance", type=float, default=0.25)
     ap.add_argument("--fd-step", type=float, default=tune_estimators.Estimator.fd_step,
@@ -137,15 +147,27 @@ def main(argv=None) -> int:
     def population(zs):
         return tune_objective.population_objective(zs, base, batch, cfg, obj, space)
 
+    def per_scenario(zs):
+        """LossTerms (leaves f32[P, B]): every candidate on every scenario (while form)."""
+
+        def member(z):
+            params = space.to_params(z, base)
+            return tune_objective.scenario_losses(
+                params, cfg, obj, batch.worlds, batch.keys, batch.maps, "while", batch.physics
+            )
+
+        return jax.vmap(member)(zs)
+
     # forward: one batch at z0 (the cost unit), while form as the tuner's zeroth-order calls
     fwd, t_fwd, m_fwd = timed(population, z0[None])
     loss0 = float(fwd.total[0])
     # central differences of the same batch-mean loss, every gain and step in one call
     eye = np.eye(n, dtype=np.float32)
     fd_z = np.concatenate([np.concatenate([z0 + h * eye, z0 - h * eye]) for h in steps])
-    fd_terms, t_fd, m_fd = timed(population, jnp.asarray(fd_z))
-    tot = np.asarray(fd_terms.total).reshape(len(steps), 2, n)
-    fd = {h: (tot[k, 0] - tot[k, 1]) / (2 * h) for k, h in enumerate(steps)}
+    fd_terms, t_fd, m_fd = timed(per_scenario, jnp.asarray(fd_z))
+    tot = np.asarray(fd_terms.total, np.float64).reshape(len(steps), 2, n, -1)  # [h, ±, gain, B]
+    fd_b = {h: (tot[k, 0] - tot[k, 1]) / (2 * h) for k, h in enumerate(steps)}  # [gain, B]
+    fd = {h: fd_b[h].mean(axis=1) for h in steps}
 
     est, cost, mem = {}, {}, {}
     # pathwise family from one per-scenario gradient call
@@ -185,6 +207,22 @@ def main(argv=None) -> int:
             est[f"smoothed-orth-{r}"] = np.mean(per_set[:r], axis=0)
             cost[f"smoothed-orth-{r}"] = (2 * n * r + 1) * t_member / t_fwd
             mem[f"smoothed-orth-{r}"] = m_sm
+    for sig_x in args.extra_sigma:  # the same directions at another σ
+        zx = jnp.concatenate([z0[None], z0 + sig_x * u, z0 - sig_x * u])
+        x_terms, t_x, m_x = timed(population, zx)
+        up_x, down_x = np.asarray(x_terms.total[1 : 1 + j]), np.asarray(x_terms.total[1 + j :])
+        sets_x = [
+            np.asarray(tune_estimators.smoothed_from_losses(
+                u[r * n : (r + 1) * n], up_x[r * n : (r + 1) * n], down_x[r * n : (r + 1) * n],
+                sig_x,
+            ))
+            for r in range(big_r)
+        ]  # fmt: skip
+        for r in sorted({1, big_r}):
+            name = f"smoothed-orth-{r}-sigma{sig_x:g}"
+            est[name] = np.mean(sets_x[:r], axis=0)
+            cost[name] = (2 * n * r + 1) * (t_x / zx.shape[0]) / t_fwd
+            mem[name] = m_x
     # smoothed, i.i.d. Gaussian antithetic pairs
     eps = jax.random.normal(jax.random.PRNGKey(2), (args.pairs, n))
     zg = jnp.concatenate([z0[None], z0 + sig * eps, z0 - sig * eps])
@@ -247,13 +285,26 @@ def main(argv=None) -> int:
         gain: {"min": float(grads[:, i].min()), "max": float(grads[:, i].max())}
         for i, gain in enumerate(tuned)
     }
+    b = args.scenarios
+    fd_uncertainty = {
+        gain: {
+            **{f"fd_h{h}": float(fd[h][i]) for h in steps},
+            # the spread of the scenarios' own differences: standard error of the batch mean
+            **{f"se_h{h}": float(fd_b[h][i].std(ddof=1) / np.sqrt(b)) for h in steps},
+            **{f"scenarios_with_the_sign_h{h}":
+               int(np.sum(np.sign(fd_b[h][i]) == np.sign(fd[h][i]))) for h in steps},
+            "step_difference": float(fd[steps[-1]][i] - fd[steps[0]][i]),
+        }
+        for i, gain in enumerate(tuned)
+    }  # fmt: skip
     out = {
         "setting": {
             "scenario": "pillars", "scenarios": args.scenarios, "seed": args.seed,
             "agents": 9, "horizon_s": args.horizon, "temperature": args.temperature,
             "tuned": list(tuned), "fd_steps": steps, "reference_step": ref_h, "sigma": sig,
             "tolerance": args.tolerance, "truncate_s": args.truncate, "pairs": args.pairs,
-            "fd_step": args.fd_step, "config": dict(settings.config),
+            "fd_step": args.fd_step, "extra_sigmas": args.extra_sigma,
+            "config": dict(settings.config),
             "objective": dataclasses.asdict(obj), "perception": cfg.perception,
         },
         "loss": {"while_form": loss0, "scan_form": scan_loss},
@@ -266,6 +317,7 @@ def main(argv=None) -> int:
             "passing": single,
         },
         "pathwise_per_scenario_range": per_scenario,
+        "fd_uncertainty": fd_uncertainty,
         "machine": {
             "cpu": cpu_model(),
             "load": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),

@@ -34,6 +34,9 @@ ESTIMATORS = ("hybrid", "smoothed", "pathwise", "clipped", "trimmed", "truncated
 # dead band ||p_{i-j}| - τ| ≤ β): their pathwise derivative misses the switches.
 SWITCH_GAINS = ("sigma_s", "beta")
 
+# bench/grad.py's σ of the smoothed variants named "smoothed-orth-R" (other σ: "-sigmaS" added)
+BENCH_SIGMA = 0.1
+
 
 @dataclasses.dataclass(frozen=True)
 class Estimator:
@@ -59,9 +62,10 @@ class Estimator:
                factor 2 of it, else the smoothed estimate (costs both)
     """
 
-    name: str = "smoothed"  # the best of bench/grad.py (docs/tuned/grad.json: smoothed-orth-2)
-    sigma: float = 0.1
-    directions: int = 2
+    # the best of bench/grad.py (docs/tuned/grad.json: smoothed-orth-1-sigma0.05)
+    name: str = "smoothed"
+    sigma: float = 0.05
+    directions: int = 1
     trim: float = 0.125
     truncate_s: float = 5.0
     fd_step: float = 0.05
@@ -84,7 +88,10 @@ class Estimator:
     @property
     def bench_name(self) -> str:
         """This estimator's variant name in bench/grad.py's results."""
-        return f"smoothed-orth-{self.directions}" if self.name == "smoothed" else self.name
+        if self.name != "smoothed":
+            return self.name
+        sigma = "" if self.sigma == BENCH_SIGMA else f"-sigma{self.sigma:g}"
+        return f"smoothed-orth-{self.directions}{sigma}"
 
     @property
     def pathwise(self) -> bool:
