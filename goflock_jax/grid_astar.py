@@ -518,12 +518,13 @@ def select_w1(
         t = jnp.linspace(0.0, 1.0, n_los_samples, dtype=jnp.float32)
         hidden_goal = native.first_hidden(free, agent, goal[None], skip_of(goal)[None], t, 1)
         goal_los = hidden_goal == 1
-        first = native.first_hidden(
-            free, agent, pathf, jax.vmap(skip_of)(pathf), t, _n_distinct(pathf)
-        )
+        goal_visible = _inside(free.shape, goal) & goal_los
+        # w1 is the goal when it is visible: the path's visibility is then not needed
+        n_test = jnp.where(goal_visible, 0, _n_distinct(pathf))
+        first = native.first_hidden(free, agent, pathf, jax.vmap(skip_of)(pathf), t, n_test)
     else:
         goal_los, first = los(goal), _first_hidden(los, pathf)
-    goal_visible = _inside(free.shape, goal) & goal_los
+        goal_visible = _inside(free.shape, goal) & goal_los
     k = jnp.maximum(first - 1, 1)
     end = path[-1]
     path_found = jnp.isfinite(dist[end[0], end[1], end[2]])

@@ -306,3 +306,29 @@ def test_gradients_flow_around_the_kernels():
     with_kernels = jax.grad(loss)(p, "native")
     assert np.array_equal(np.asarray(jax.grad(loss)(p, "xla")), np.asarray(with_kernels))
     assert np.all(np.isfinite(np.asarray(with_kernels))) and np.any(np.asarray(with_kernels) != 0)
+
+
+def test_line_of_sight_sparse_grid_equals_jax():
+    """A sparse grid of single blocked cells (a sample that misses one changes the answer), the
+    pipeline's 2 samples per cell of the diagonal, short and long segments, skipped starts; t
+    ascending and the same samples shuffled: both agree with grid_astar.line_of_sight."""
+    rng = np.random.default_rng(11)
+    shape = (40, 24, 8)
+    n = grid_astar.los_samples(shape)
+    t = jnp.linspace(0.0, 1.0, n, dtype=jnp.float32)
+    shuffled = jnp.asarray(rng.permutation(np.asarray(t)))
+    free = jnp.asarray(rng.uniform(size=shape) > 0.03)
+    agents = jnp.asarray(rng.uniform(-1, np.array(shape), (300, 3)), jnp.float32)
+    reach = rng.choice([1.5, 6.0, 60.0], (300, 1))
+    targets = jnp.asarray(agents + rng.uniform(-1, 1, (300, 3)) * reach, jnp.float32)
+    skip = jnp.asarray(np.where(rng.uniform(size=300) < 0.3, rng.uniform(0, 0.5, 300), 0.0),
+                       jnp.float32)  # fmt: skip
+    vis = jax.jit(jax.vmap(lambda a, b, s: grid_astar.line_of_sight(free, a, b, n, s)))(
+        agents, targets, skip
+    )
+    for ts in (t, shuffled):
+        got = jax.jit(
+            jax.vmap(lambda a, b, s, ts=ts: native.first_hidden(free, a, b[None], s[None], ts, 1))
+        )(agents, targets, skip)
+        assert np.array_equal(np.asarray(got) == 1, np.asarray(vis))
+    assert 0.2 < float(np.mean(vis)) < 0.9  # both answers occur

@@ -96,8 +96,11 @@ struct Broadcast {
 // loader passes GOFLOCK_TARGET_CLONES (x86-64 ELF; elsewhere GCC/Clang reject the attribute).
 #ifdef GOFLOCK_TARGET_CLONES
 #define GF_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+// The line of sight also needs FMA (std::fma is a libm call on the baseline x86-64).
+#define GF_CLONES_FMA __attribute__((target_clones("avx512f", "arch=x86-64-v3", "default")))
 #else
 #define GF_CLONES
+#define GF_CLONES_FMA
 #endif
 
 // Minimum and maximum by value (std::min's references kept GCC from vectorising the loops);
@@ -470,8 +473,8 @@ ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> 
 // rounded to its nearest cell floor(p + 0.5); cells outside the grid and samples with
 // t < skip count as free.
 
-bool line_of_sight(const uint8_t* free, const Grid& g, const float* a, const float* b, float skip,
-                   const float* t, int64_t n_samples) {
+GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float* a,
+                                 const float* b, float skip, const float* t, int64_t n_samples) {
   const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
   const int64_t dims[3] = {g.nx, g.ny, g.nz};
   for (int64_t s = 0; s < n_samples; ++s) {
