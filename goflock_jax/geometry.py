@@ -448,6 +448,9 @@ def geometry_index(world: World, origin, shape: tuple[int, int, int]) -> Geometr
         cand = _cell_candidates(centre, outer, inner, valid, c, half)
         out, exact = [], jnp.array(True)
         for flags, n_slots in zip(jnp.split(cand, [nb, nb + nc]), slots, strict=True):
+            if n_slots == 0:  # a kind without slots (`world.fit_capacity(drop_unused=True)`)
+                out += [jnp.zeros((0,), jnp.int32), jnp.zeros((0,), bool)]
+                continue
             # the first n_slots flagged indices, ascending: one first-True search per slot
             idx, ok, left = [], [], flags
             for _ in range(n_slots):

@@ -65,7 +65,10 @@ def chunk_runner(cfg: Config, n_devices: int):
     def run(params, worlds, keys, physics: Physics | None = None):
         physics = default_physics() if physics is None else physics
         check_physics(physics, cfg, np.shape(keys)[0])
-        worlds = world.fit_capacity(worlds)  # the same results over fewer padded primitives
+        # the same results over fewer padded primitives
+        worlds = world.fit_capacity(
+            worlds, drop_unused=world.drops_unused_kinds(cfg.perception, cfg.dynamics)
+        )
         physics_rows = broadcast_physics(physics, np.shape(keys)[0])
         return compiled(physics)(params, physics_rows, worlds, keys)
 

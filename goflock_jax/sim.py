@@ -343,7 +343,9 @@ def batch_rollout(
                   physics=physics)  # fmt: skip
     check_keys(keys, np.shape(worlds.starts)[0])
     cfg = comm.resolve(cfg, physics)
-    worlds = world_lib.fit_capacity(worlds)
+    worlds = world_lib.fit_capacity(
+        worlds, drop_unused=world_lib.drops_unused_kinds(cfg.perception, cfg.dynamics)
+    )
     return _batch_rollout(params, physics, cfg, worlds, keys, batched_params)
 
 

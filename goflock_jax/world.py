@@ -263,22 +263,30 @@ def pad_world(world: World, capacity: tuple[int, int, int]) -> World:
 CAPACITY_MULTIPLE = 8  # fit_capacity rounds up to this, so most chunks of a study share a compile
 
 
-def fit_capacity(world: World, multiple: int = CAPACITY_MULTIPLE) -> World:
+def fit_capacity(
+    world: World, multiple: int = CAPACITY_MULTIPLE, drop_unused: bool = False
+) -> World:
     """``world`` (unbatched or a stacked batch) without its trailing padding slots: each kind
     keeps the slots up to its last one valid in any world, rounded up to ``multiple`` (at most
     the capacity, at least 1). Padding evaluates to ``FAR`` and never wins a minimum, so every
     query returns the same values on fewer primitives (trajectories tested byte-identical);
-    the exhaustive queries cost in proportion to the capacity. A traced world is returned as
-    it is (its masks are not known)."""
+    the exhaustive queries cost in proportion to the capacity. ``drop_unused``: a kind that no
+    world uses keeps no slot at all (the pillars' padding ellipsoid cost as much as ~10 boxes
+    per query), as long as some kind keeps one (a capacity of 0 is for the exact geometry
+    queries only: see `drops_unused_kinds`). A traced world is returned as it is (its masks
+    are not known)."""
     masks = (world.box_mask, world.cyl_mask, world.ell_mask)
     if any(isinstance(m, jax.core.Tracer) for m in masks):
         return world
     changes = {}
-    for kind in ("box", "cyl", "ell"):
+    used_kinds = [bool(np.any(np.asarray(m))) for m in masks]
+    for kind, in_use in zip(("box", "cyl", "ell"), used_kinds, strict=True):
         mask = np.asarray(getattr(world, f"{kind}_mask"))
         cap = mask.shape[-1]
         used = np.nonzero(mask.reshape(-1, cap).any(0))[0]
         n = min(cap, max(1, -(-(int(used[-1]) + 1 if used.size else 1) // multiple) * multiple))
+        if drop_unused and not in_use and any(used_kinds):
+            n = 0
         if n < cap:
             lead = mask.ndim - 1  # batch axes before the slot axis
             for f in _fields():
@@ -288,6 +296,14 @@ def fit_capacity(world: World, multiple: int = CAPACITY_MULTIPLE) -> World:
     if not changes:
         return world
     return World(**{**{k: getattr(world, k) for k in _fields()}, **changes})
+
+
+def drops_unused_kinds(perception: str, dynamics: str) -> bool:
+    """Whether a pipeline may run on worlds whose unused kinds have 0 slots (`fit_capacity`):
+    the known map with the point mass or the quadrotor twin, which see the world only through
+    the exact geometry queries (the depth renderer and MJX's contact model are built for at
+    least one slot of each kind)."""
+    return perception == "known" and dynamics != "mjx"
 
 
 def _fields() -> list[str]:

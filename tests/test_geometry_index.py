@@ -102,14 +102,15 @@ def test_indexed_rasterisation_equals_exhaustive(world_and_index):
 def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, n):
     """A batch of known-map rollouts rasterised through the candidate index (the scenario's
     full capacity) equals the exhaustive path over the capacity fitted to the batch
-    (`world.fit_capacity`) bit for bit."""
+    (`world.fit_capacity`, unused kinds dropped) bit for bit."""
     cfg = make_config(grid_shape=scenarios.SCENARIO_GRID[name], t_max=4.0)
     params = make_params()
     worlds = scenarios.scenario_batch(name, range(40, 40 + n))
     keys = jax.random.split(jax.random.key(3), n)
     runs = {}
-    fitted = world.fit_capacity(worlds)
+    fitted = world.fit_capacity(worlds, drop_unused=True)
     assert name == "wall" or fitted.capacity < worlds.capacity
+    assert name != "pillars" or fitted.capacity[2] == 0  # no ellipsoid slot left
     # the full pillar capacity rasterises through the index, the fitted one needs none
     assert geometry.index_pays(worlds.capacity) == (name == "pillars")
     for indexed in (True, False):
@@ -231,3 +232,28 @@ def test_reference_geometry_is_selected_by_the_environment():
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         flags[value] = out.stdout.strip()
     assert flags == {"1": "False", "0": "True"}
+
+
+@pytest.mark.parametrize("name", ["pillars", "wall"])
+def test_dropped_kinds_give_the_same_queries(name):
+    """With the kinds no world of the batch uses dropped to 0 slots (pillars: the ellipsoid;
+    wall: all but the boxes), the signed distance and the nearest point equal those over the
+    full capacity bit for bit (the rollouts: `test_known_pipeline_with_index_equals_exhaustive_
+    bitwise`), and the dropped kinds were really unused (float64 NumPy distances unchanged)."""
+    worlds = scenarios.scenario_batch(name, range(3))
+    fitted = world.fit_capacity(worlds, drop_unused=True)
+    used = [bool(np.asarray(m).any()) for m in (worlds.box_mask, worlds.cyl_mask, worlds.ell_mask)]
+    assert [c > 0 for c in fitted.capacity] == used
+    rng = np.random.default_rng(2)
+    lo, hi = np.asarray(worlds.bounds[0])
+    pts = jnp.asarray(rng.uniform(lo, hi, (64, 3)), jnp.float32)
+    run = jax.jit(
+        jax.vmap(lambda w: jax.vmap(lambda p: geometry.nearest_obstacle_point(w, p))(pts))
+    )
+    for a, b in zip(run(worlds), run(fitted), strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    one = world.world_at(fitted, 0)
+    np.testing.assert_array_equal(
+        geometry.np_signed_distance(one, np.asarray(pts)),
+        geometry.np_signed_distance(world.world_at(worlds, 0), np.asarray(pts)),
+    )
