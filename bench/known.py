@@ -15,10 +15,12 @@ Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch si
   today's results before the component-wise formulas), measured in the same run, and the ratio;
 * stage shares at batch 64 (one device, jitted stage functions vmapped over the batch, on the
   drones' states after 2 s of flight; the worlds fitted as the chunk runner fits them,
-  ``world.fit_capacity``): building the known map (rasterise + wavefront, once per
-  scenario, spread over the flight's perception periods), one perception update (w1, w2,
-  w3/w4), the 6 navigation ticks of a perception period (APF + point mass + the per-tick
-  distances);
+  ``world.fit_capacity``, unused kinds dropped): building the known map (rasterise +
+  wavefront, once per scenario, spread over the flight's perception periods), one perception
+  update (w1, w2, w3/w4; w1 alone also timed), the 6 navigation ticks of a perception period
+  (APF + point mass + the per-tick distances);
+* the loop forms at batch 32 (pillars, one device): the studies' while loop over periods
+  vmapped, ``rollout_scan`` vmapped and the while loop under ``lax.map`` (`loop_forms`);
 * the floor: the APF + point-mass tick alone with a given Percept, drone-steps per second, at
   9 drones x 256 scenarios over ``--devices`` devices;
 * peak resident memory (``ru_maxrss``), the CPU model and the load average before and after.
@@ -60,6 +62,7 @@ from jax.sharding import PartitionSpec as P  # noqa: E402
 
 from goflock_jax import (  # noqa: E402
     geometry,
+    grid_astar,
     parallel,
     perception,
     registry,
@@ -118,7 +121,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     """Seconds per call of each stage, vmapped over ``batch`` scenarios on one device."""
     cfg = config(scenario, t_max)
     params = make_params()
-    worlds = world.fit_capacity(scenarios.scenario_batch(scenario, range(batch)))
+    worlds = world.fit_capacity(scenarios.scenario_batch(scenario, range(batch)), drop_unused=True)
     keys = jax.random.split(jax.random.key(0), batch)
     build = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))
     known, _ = _timed(build, worlds)
@@ -131,6 +134,10 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     update = jax.jit(jax.vmap(lambda w, s, p: perception.flock_percepts(cfg, w, s, p)))
     percepts, _ = _timed(update, worlds, known, pos)
     _, t_update = _timed(update, worlds, known, pos)
+    # the update's two parts: w1 (path descent + line of sight) and the exact geometry (w2, w3/w4)
+    w1_only = jax.jit(jax.vmap(lambda w, s, p: jax.vmap(lambda q: _w1(cfg, w, s, q))(p)))
+    _timed(w1_only, worlds, known, pos)
+    _, t_w1 = _timed(w1_only, worlds, known, pos)
 
     def ticks(w, p, v, pc):
         def tick(c, _):
@@ -162,10 +169,45 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
         "share": {k: v / total for k, v in per_period.items()},
         "us_per_drone_update": {
             "perception_update": t_update / (batch * N_AGENTS) * 1e6,
+            "w1": t_w1 / (batch * N_AGENTS) * 1e6,
             "tick": t_ticks / (batch * N_AGENTS * cfg.perception_period) * 1e6,
             "build_per_scenario_ms": t_build / batch * 1e3,
         },
     }
+
+
+def _w1(cfg, w, known, p):
+    """w1 of one drone at p (the part of `perception.known_percept` before the geometry)."""
+    cell = cfg.planner.grid_cell
+    plan = grid_astar.select_w1(
+        known.free, known.dist, grid_astar.world_to_cell(p, known.origin, cell),
+        grid_astar.world_to_cell(w.goal, known.origin, cell), cfg.planner.path_steps,
+        grid_astar.los_samples(cfg.planner.grid_shape), kernels=cfg.kernels,
+    )  # fmt: skip
+    return plan.w1_cell
+
+
+def loop_forms(scenario: str, batch: int, t_max: float) -> dict:
+    """Seconds per call of the batch's rollouts on one device in three loop forms (the same
+    trajectories): `sim.rollout` vmapped (the studies' form: a while loop over periods whose
+    batched condition selects the carry and the record buffers every period), `sim.rollout_scan`
+    vmapped (every period, records stacked by the scan, no select) and `sim.rollout` under
+    ``lax.map`` (scenarios one after another, nothing batched)."""
+    cfg = config(scenario, t_max)
+    params = make_params()
+    worlds = world.fit_capacity(scenarios.scenario_batch(scenario, range(batch)), drop_unused=True)
+    keys = jax.random.split(jax.random.key(0), batch)
+    forms = {
+        "while_vmap": jax.vmap(lambda w, k: sim.rollout(params, cfg, w, k)),
+        "scan_vmap": jax.vmap(lambda w, k: sim.rollout_scan(params, cfg, w, k)),
+        "while_map": lambda ws, ks: jax.lax.map(lambda x: sim.rollout(params, cfg, *x), (ws, ks)),
+    }
+    out = {"batch": batch, "seconds_per_call": {}}
+    for name, fn in forms.items():
+        fn = jax.jit(fn)
+        _timed(fn, worlds, keys)
+        out["seconds_per_call"][name] = min(_timed(fn, worlds, keys)[1] for _ in range(2))
+    return out
 
 
 def dataclass_replace(cfg, **kw):
@@ -239,6 +281,8 @@ def main():
                   f"(component-wise: {speedup:.2f}x)", flush=True)  # fmt: skip
     out["stages"] = {s: stage_shares(s, 64, a.t_max) for s in a.scenarios.split(",")}
     print("stages", json.dumps(out["stages"], indent=1), flush=True)
+    out["loop_forms"] = {"pillars": loop_forms("pillars", 32, a.t_max)}
+    print("loop forms", json.dumps(out["loop_forms"], indent=1), flush=True)
     out["floor"] = floor_rate("pillars", 256, a.devices)
     print(f"floor: {out['floor']['drone_steps_per_second'] / 1e6:.2f} M drone-steps/s", flush=True)
     best = out["pipeline"].get("pillars", [{}])[-1]
