@@ -27,6 +27,10 @@
 #include <limits>
 #include <vector>
 
+#ifdef GOFLOCK_TARGET_CLONES
+#include <immintrin.h>
+#endif
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -490,6 +494,71 @@ GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float
   return true;
 }
 
+#ifdef GOFLOCK_TARGET_CLONES
+// line_of_sight 16 samples at a time (AVX-512): the same fma, + 0.5 and floor per sample, so the
+// same cells; the floors are clamped to [-1, dim] before the integer conversion (the same cell
+// inside the grid, still outside when outside). The free bytes are gathered as 32-bit words at
+// min(index, n - 4), shifted, so no read passes the end of the grid (needs n >= 4).
+__attribute__((target("avx512f"))) bool line_of_sight_x16(const uint8_t* free, const Grid& g,
+                                                         const float* a, const float* b,
+                                                         float skip, const float* t,
+                                                         int64_t n_samples) {
+  const __m512 av[3] = {_mm512_set1_ps(a[0]), _mm512_set1_ps(a[1]), _mm512_set1_ps(a[2])};
+  const __m512 dv[3] = {_mm512_set1_ps(b[0] - a[0]), _mm512_set1_ps(b[1] - a[1]),
+                        _mm512_set1_ps(b[2] - a[2])};
+  const __m512 dims[3] = {_mm512_set1_ps(static_cast<float>(g.nx)),
+                          _mm512_set1_ps(static_cast<float>(g.ny)),
+                          _mm512_set1_ps(static_cast<float>(g.nz))};
+  const __m512 half = _mm512_set1_ps(0.5f), minus_one = _mm512_set1_ps(-1.0f);
+  const __m512 zero = _mm512_setzero_ps(), skip_v = _mm512_set1_ps(skip);
+  const __m512i ny = _mm512_set1_epi32(static_cast<int32_t>(g.ny));
+  const __m512i nz = _mm512_set1_epi32(static_cast<int32_t>(g.nz));
+  const __m512i last = _mm512_set1_epi32(static_cast<int32_t>(g.nx * g.ny * g.nz - 4));
+  const __m512i byte_mask = _mm512_set1_epi32(0xff), zero_i = _mm512_setzero_si512();
+  for (int64_t s0 = 0; s0 < n_samples; s0 += 16) {
+    const int64_t m = std::min<int64_t>(16, n_samples - s0);
+    const __mmask16 live = static_cast<__mmask16>(m == 16 ? 0xffff : (1u << m) - 1);
+    const __m512 ts = _mm512_maskz_loadu_ps(live, t + s0);
+    __mmask16 tested = live & _mm512_cmp_ps_mask(ts, skip_v, _CMP_NLT_UQ);  // !(t < skip)
+    __m512i c[3];
+    for (int k = 0; k < 3; ++k) {
+      __m512 x = _mm512_add_ps(_mm512_fmadd_ps(ts, dv[k], av[k]), half);
+      x = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+      tested &= _mm512_cmp_ps_mask(x, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(x, dims[k], _CMP_LT_OQ);
+      c[k] = _mm512_cvttps_epi32(_mm512_min_ps(_mm512_max_ps(x, minus_one), dims[k]));
+    }
+    const __m512i flat = _mm512_add_epi32(
+        _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(c[0], ny), c[1]), nz), c[2]);
+    const __m512i at = _mm512_min_epi32(flat, last);
+    const __m512i word = _mm512_mask_i32gather_epi32(zero_i, tested, at, free, 1);
+    const __m512i shift = _mm512_slli_epi32(_mm512_sub_epi32(flat, at), 3);
+    const __m512i byte = _mm512_and_si512(_mm512_srlv_epi32(word, shift), byte_mask);
+    if (_mm512_mask_cmpeq_epi32_mask(tested, byte, zero_i)) return false;
+  }
+  return true;
+}
+#endif
+
+// line_of_sight_x16 where the CPU has AVX-512 and the grid fits its 32-bit indices.
+bool use_x16(const Grid& g) {
+#ifdef GOFLOCK_TARGET_CLONES
+  static const bool avx512 = __builtin_cpu_supports("avx512f");
+  const int64_t n = g.nx * g.ny * g.nz;
+  return avx512 && n >= 4 && n < (int64_t{1} << 31) && g.nx < (1 << 24) && g.ny < (1 << 24) &&
+         g.nz < (1 << 24);
+#else
+  return false;
+#endif
+}
+
+bool los(bool x16, const uint8_t* free, const Grid& g, const float* a, const float* b, float skip,
+         const float* t, int64_t n_samples) {
+#ifdef GOFLOCK_TARGET_CLONES
+  if (x16) return line_of_sight_x16(free, g, a, b, skip, t, n_samples);
+#endif
+  return line_of_sight(free, g, a, b, skip, t, n_samples);
+}
+
 // Index of the first of targets[0 .. n_test) not in line of sight of `agent`, else n_targets.
 ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
                        ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
@@ -508,6 +577,7 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
+  const bool x16 = use_x16(g);
   for (int64_t b = 0; b < out.count; ++b) {
     const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + f_in.index(b, out) * shape.n;
     const float* ag = agent.typed_data() + 3 * a_in.index(b, out);
@@ -517,7 +587,7 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
     const int64_t m = std::min<int64_t>(n_test.typed_data()[n_in.index(b, out)], n_targets);
     int32_t hidden = static_cast<int32_t>(n_targets);
     for (int64_t i = 0; i < m; ++i)
-      if (!line_of_sight(fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
+      if (!los(x16, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
         hidden = static_cast<int32_t>(i);
         break;
       }
