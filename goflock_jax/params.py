@@ -133,11 +133,12 @@ class Config:
                         is a sphere of Physics.drone_radius that cannot enter an obstacle and
                         slides along its surface: goflock_jax.contact, MuJoCo contacts under
                         mjx; a touch is a collision, so drone_radius < collision_radius)
-    scenario_loop       how a batch of scenarios is evaluated: vmap (all at once, best for the
-                        light known-map pipeline) | map (one after another: each scenario's
-                        voxel maps stay in cache and it stops when it ends, 1.1-1.5x faster
-                        for depth) | auto (map for depth perception on the CPU, else vmap;
-                        vmap on a GPU/TPU). Results are the same bit for bit.
+    scenario_loop       how a batch of scenarios is evaluated: vmap (all at once) | map (one
+                        after another: each scenario's voxel maps stay in cache and it stops
+                        when it ends, 1.1-1.5x faster for depth) | groups (vmapped groups of 16,
+                        one after another) | auto (on the CPU: map for depth perception, groups
+                        for the known map; vmap on a GPU/TPU). Trajectories are the same bit
+                        for bit.
     smooth_temperature  APF smooth-surrogate temperature (0 = the paper's exact form; >0 only
                         while tuning, see apf.py)
     comm_model          how the drones' states reach each other, one of COMM_MODELS: ideal
@@ -303,7 +304,7 @@ def load_params(path: str | Path) -> Params:
     return make_params(**data)
 
 
-SCENARIO_LOOPS = ("auto", "vmap", "map")
+SCENARIO_LOOPS = ("auto", "vmap", "map", "groups")
 COMM_MODELS = ("auto", "ideal", "radio")
 _CONFIG_CHOICES = {
     "controller": CONTROLLERS, "perception": PERCEPTIONS, "dynamics": DYNAMICS,

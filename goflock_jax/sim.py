@@ -312,21 +312,39 @@ def rollout_scan(
     return _trajectory(records, final.converged)
 
 
+# Scenarios per vmapped group of the known-map pipeline on the CPU (``scenario_loop`` "auto"):
+# the groups run one after another, so a group's known maps and record buffers stay in cache
+# through its flight and it stops when its own scenarios end (one vmap over 128 pillar
+# scenarios ran ~2.7x slower per scenario than groups of 16 on this 2-core machine:
+# docs/known.md, third round).
+CPU_KNOWN_GROUP = 16
+
+
 def scenario_loop(cfg: Config) -> str:
     """``Config.scenario_loop`` resolved: "auto" is "map" for the depth pipeline on the CPU
-    (one scenario's maps stay in cache) and "vmap" otherwise, on accelerators always (a map
-    would run the scenarios one after another on a device built for wide batches)."""
+    (one scenario's maps stay in cache), "groups" (vmapped groups of ``CPU_KNOWN_GROUP``
+    scenarios, one group after another) for the known map on the CPU, and "vmap" on
+    accelerators always (a map would run the scenarios one after another on a device built
+    for wide batches)."""
     if cfg.scenario_loop != "auto":
         return cfg.scenario_loop
-    return "map" if cfg.perception == "depth" and jax.default_backend() == "cpu" else "vmap"
+    if jax.default_backend() != "cpu":
+        return "vmap"
+    return "map" if cfg.perception == "depth" else "groups"
 
 
 def over_scenarios(cfg: Config, fn, *xs):
     """``fn`` applied to every row of the stacked arguments ``xs`` (leading axis B), as
-    ``Config.scenario_loop`` says: one ``vmap`` or a ``lax.map`` (scenarios one after another).
-    Each scenario's computation is the same either way, so the results are equal bit for bit."""
-    if scenario_loop(cfg) == "map":
+    ``scenario_loop(cfg)`` says: one ``vmap``, a ``lax.map`` (scenarios one after another) or
+    a ``lax.map`` over vmapped groups. Each scenario's trajectory is the same either way (a
+    recorded minimum inter-agent distance may differ in its last bit: XLA vectorises the
+    pairwise norms differently at another batch width; tested)."""
+    loop = scenario_loop(cfg)
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if loop == "map":
         return jax.lax.map(lambda x: fn(*x), xs)
+    if loop == "groups" and n > CPU_KNOWN_GROUP:
+        return jax.lax.map(lambda x: fn(*x), xs, batch_size=CPU_KNOWN_GROUP)
     return jax.vmap(fn)(*xs)
 
 

@@ -17,6 +17,7 @@ import pytest
 
 from goflock_jax import geometry, metrics, perception, scenarios, sim, world
 from goflock_jax.params import make_config, make_params, with_settings
+from goflock_jax.physics import default_physics
 
 SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
 
@@ -129,7 +130,7 @@ def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, 
 def test_scenario_loop_auto_is_vmap_on_accelerators(monkeypatch, backend):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     depth, known = make_config(perception="depth"), make_config(perception="known")
-    assert sim.scenario_loop(known) == "vmap"
+    assert sim.scenario_loop(known) == ("groups" if backend == "cpu" else "vmap")
     assert sim.scenario_loop(depth) == ("map" if backend == "cpu" else "vmap")
     for loop in ("map", "vmap"):
         assert sim.scenario_loop(with_settings(depth, scenario_loop=loop)) == loop
@@ -257,3 +258,28 @@ def test_dropped_kinds_give_the_same_queries(name):
         geometry.np_signed_distance(one, np.asarray(pts)),
         geometry.np_signed_distance(world.world_at(worlds, 0), np.asarray(pts)),
     )
+
+
+DEFAULTS = default_physics()
+
+
+@pytest.mark.slow
+def test_groups_of_scenarios_equal_one_vmap():
+    """20 pillar scenarios as vmapped groups of 16 + 4 (the known map's "auto" on the CPU) and
+    as one vmap: the same trajectories (pos, vel, active, w1, min_obstacle) bit for bit; the
+    recorded minimum inter-agent distance within 2 float32 ulps (XLA vectorises the pairwise
+    norms differently at another batch width; it is a reduction of the same positions)."""
+    cfg = make_config(grid_shape=scenarios.SCENARIO_GRID["pillars"], t_max=3.0)
+    params = make_params()
+    worlds = world.fit_capacity(scenarios.scenario_batch("pillars", range(20)), drop_unused=True)
+    keys = jax.random.split(jax.random.key(4), 20)
+    runs = {}
+    for loop in ("groups", "vmap"):
+        c = with_settings(cfg, scenario_loop=loop)
+        run = jax.jit(lambda w, k, c=c: sim.rollout_scenarios(params, DEFAULTS, c, w, k, False))
+        runs[loop] = run(worlds, keys)
+    for field in ("pos", "vel", "active", "min_obstacle", "w1"):
+        a, b = (np.asarray(getattr(runs[k], field)) for k in ("groups", "vmap"))
+        assert a.tobytes() == b.tobytes(), field
+    a, b = (np.asarray(runs[k].min_interagent) for k in ("groups", "vmap"))
+    np.testing.assert_array_max_ulp(a, b, maxulp=2)
