@@ -17,6 +17,7 @@ import pytest
 
 from goflock_jax import geometry, metrics, perception, scenarios, sim, world
 from goflock_jax.params import make_config, make_params, with_settings
+from goflock_jax.physics import default_physics
 
 SCENES = [("pillars", 3), ("wall", 5), ("forest", 1)]
 
@@ -102,14 +103,15 @@ def test_indexed_rasterisation_equals_exhaustive(world_and_index):
 def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, n):
     """A batch of known-map rollouts rasterised through the candidate index (the scenario's
     full capacity) equals the exhaustive path over the capacity fitted to the batch
-    (`world.fit_capacity`) bit for bit."""
+    (`world.fit_capacity`, unused kinds dropped) bit for bit."""
     cfg = make_config(grid_shape=scenarios.SCENARIO_GRID[name], t_max=4.0)
     params = make_params()
     worlds = scenarios.scenario_batch(name, range(40, 40 + n))
     keys = jax.random.split(jax.random.key(3), n)
     runs = {}
-    fitted = world.fit_capacity(worlds)
+    fitted = world.fit_capacity(worlds, drop_unused=True)
     assert name == "wall" or fitted.capacity < worlds.capacity
+    assert name != "pillars" or fitted.capacity[2] == 0  # no ellipsoid slot left
     # the full pillar capacity rasterises through the index, the fitted one needs none
     assert geometry.index_pays(worlds.capacity) == (name == "pillars")
     for indexed in (True, False):
@@ -128,7 +130,7 @@ def test_known_pipeline_with_index_equals_exhaustive_bitwise(monkeypatch, name, 
 def test_scenario_loop_auto_is_vmap_on_accelerators(monkeypatch, backend):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     depth, known = make_config(perception="depth"), make_config(perception="known")
-    assert sim.scenario_loop(known) == "vmap"
+    assert sim.scenario_loop(known) == ("groups" if backend == "cpu" else "vmap")
     assert sim.scenario_loop(depth) == ("map" if backend == "cpu" else "vmap")
     for loop in ("map", "vmap"):
         assert sim.scenario_loop(with_settings(depth, scenario_loop=loop)) == loop
@@ -231,3 +233,53 @@ def test_reference_geometry_is_selected_by_the_environment():
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         flags[value] = out.stdout.strip()
     assert flags == {"1": "False", "0": "True"}
+
+
+@pytest.mark.parametrize("name", ["pillars", "wall"])
+def test_dropped_kinds_give_the_same_queries(name):
+    """With the kinds no world of the batch uses dropped to 0 slots (pillars: the ellipsoid;
+    wall: all but the boxes), the signed distance and the nearest point equal those over the
+    full capacity bit for bit (the rollouts: `test_known_pipeline_with_index_equals_exhaustive_
+    bitwise`), and the dropped kinds were really unused (float64 NumPy distances unchanged)."""
+    worlds = scenarios.scenario_batch(name, range(3))
+    fitted = world.fit_capacity(worlds, drop_unused=True)
+    used = [bool(np.asarray(m).any()) for m in (worlds.box_mask, worlds.cyl_mask, worlds.ell_mask)]
+    assert [c > 0 for c in fitted.capacity] == used
+    rng = np.random.default_rng(2)
+    lo, hi = np.asarray(worlds.bounds[0])
+    pts = jnp.asarray(rng.uniform(lo, hi, (64, 3)), jnp.float32)
+    run = jax.jit(
+        jax.vmap(lambda w: jax.vmap(lambda p: geometry.nearest_obstacle_point(w, p))(pts))
+    )
+    for a, b in zip(run(worlds), run(fitted), strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    one = world.world_at(fitted, 0)
+    np.testing.assert_array_equal(
+        geometry.np_signed_distance(one, np.asarray(pts)),
+        geometry.np_signed_distance(world.world_at(worlds, 0), np.asarray(pts)),
+    )
+
+
+DEFAULTS = default_physics()
+
+
+@pytest.mark.slow
+def test_groups_of_scenarios_equal_one_vmap():
+    """20 pillar scenarios as vmapped groups of 16 + 4 (the known map's "auto" on the CPU) and
+    as one vmap: the same trajectories (pos, vel, active, w1, min_obstacle) bit for bit; the
+    recorded minimum inter-agent distance within 2 float32 ulps (XLA vectorises the pairwise
+    norms differently at another batch width; it is a reduction of the same positions)."""
+    cfg = make_config(grid_shape=scenarios.SCENARIO_GRID["pillars"], t_max=3.0)
+    params = make_params()
+    worlds = world.fit_capacity(scenarios.scenario_batch("pillars", range(20)), drop_unused=True)
+    keys = jax.random.split(jax.random.key(4), 20)
+    runs = {}
+    for loop in ("groups", "vmap"):
+        c = with_settings(cfg, scenario_loop=loop)
+        run = jax.jit(lambda w, k, c=c: sim.rollout_scenarios(params, DEFAULTS, c, w, k, False))
+        runs[loop] = run(worlds, keys)
+    for field in ("pos", "vel", "active", "min_obstacle", "w1"):
+        a, b = (np.asarray(getattr(runs[k], field)) for k in ("groups", "vmap"))
+        assert a.tobytes() == b.tobytes(), field
+    a, b = (np.asarray(runs[k].min_interagent) for k in ("groups", "vmap"))
+    np.testing.assert_array_max_ulp(a, b, maxulp=2)
