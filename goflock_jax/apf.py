@@ -60,8 +60,9 @@ def flock_neighbours(pos: jax.Array, k: int) -> jax.Array:
 
 def k_smallest(d2: jax.Array, k: int) -> jax.Array:
     """Indices int32[..., k] of the k smallest entries of each row of d2 f32[..., M], smallest
-    first, ties to the lower index (the order of `lax.top_k` of -d2). k rounds of argmin: for
-    the small k of a flock about 1.6x cheaper per tick than top_k under vmap on the CPU."""
+    first, ties to the lower index (the order of `lax.top_k` of -d2), by k rounds of argmin.
+    Timed against top_k on the CPU (bench/tick.py), it was 2.1x at load 12 but 0.77-0.96x on
+    a quiet machine: not a measured speed-up (docs/known.md, "After the merge")."""
     columns = jnp.arange(d2.shape[-1])
     picks = [jnp.zeros(d2.shape[:-1] + (0,), jnp.int32)]  # k = 0: no neighbours
     for _ in range(k):

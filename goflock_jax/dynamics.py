@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from goflock_jax.checks import is_concrete
 from goflock_jax.numerics import safe_norm
 from goflock_jax.params import Config
 from goflock_jax.physics import Physics, default_physics
@@ -133,10 +134,6 @@ def _dynamics_key(key: jax.Array | None, data: int) -> jax.Array | None:
 NOISE_STD = {"pos": "pos_noise_std", "vel": "vel_noise_std", "gust": "gust_std"}
 
 
-def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def noise_drawn(cfg: Config) -> frozenset:
     """The sources a rollout draws per tick under ``cfg.noise_draws`` ("auto", unresolved:
     every one)."""
@@ -155,12 +152,12 @@ def resolve_noise(cfg: Config, physics: Physics) -> Config:
 
     def skippable(name):
         std = getattr(physics, NOISE_STD[name])
-        return _concrete(std) and np.ndim(std) == 0 and float(std) == 0.0
+        return is_concrete(std) and np.ndim(std) == 0 and float(std) == 0.0
 
     if cfg.noise_draws != "auto":
         for name in sorted(set(NOISE_STD) - noise_drawn(cfg)):
             std = getattr(physics, NOISE_STD[name])
-            if _concrete(std) and np.any(np.asarray(std) != 0):
+            if is_concrete(std) and np.any(np.asarray(std) != 0):
                 raise ValueError(
                     f"Config.noise_draws = {cfg.noise_draws!r} draws no {name} noise, but "
                     f"Physics.{NOISE_STD[name]} = {np.asarray(std).tolist()} asks for it: use "
