@@ -30,6 +30,9 @@ CASES = {
     "gust_only4": (dict(t_max=6.0), "pillars", 4, dict(gust_std=0.3, wind_speed=1.0)),
     "mcguire4": (dict(t_max=6.0, controller="mcguire"), "pillars", 4, dict(vel_noise_std=0.1)),
     "contact4": (dict(t_max=6.0, collision_response="contact"), "pillars", 4, {}),
+    # flights that end before t_max: the records of the periods after the end
+    "ended8": (dict(t_max=40.0), "pillars", 8, {}),
+    "ended4_map": (dict(t_max=40.0, scenario_loop="map"), "pillars", 4, {}),
 }  # fmt: skip
 
 

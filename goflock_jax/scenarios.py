@@ -236,17 +236,23 @@ def _lattice_pillars(rng, boxes: list, cylinders: list) -> None:
 def poisson_disk_centres(rng, min_distance: float, n_darts: int, x_range, y_range, cap: int):
     """Random sequential (dart-throwing) Poisson-disk sample: ``n_darts`` uniform candidates
     in the rectangle, each kept when at least ``min_distance`` from every kept one, at most
-    ``cap`` kept. f64[n, 2]."""
+    ``cap`` kept. f64[n, 2].
+
+    Each kept dart strikes out, in one vectorised pass, every later dart it is too close to;
+    the next kept one is the first dart left (the same squared distances as testing each
+    dart against the kept set in turn, so the same sample bit for bit)."""
     darts = rng.uniform([x_range[0], y_range[0]], [x_range[1], y_range[1]], (n_darts, 2))
-    kept = np.empty((cap, 2))
-    n = 0
-    for p in darts:
-        if n == cap:
+    allowed = np.ones(n_darts, bool)
+    kept, start = [], 0
+    while len(kept) < cap:
+        left = np.flatnonzero(allowed[start:])
+        if left.size == 0:
             break
-        if n == 0 or np.min(np.sum((kept[:n] - p) ** 2, axis=1)) >= min_distance**2:
-            kept[n] = p
-            n += 1
-    return kept[:n]
+        j = start + int(left[0])
+        kept.append(j)
+        allowed &= np.sum((darts - darts[j]) ** 2, axis=1) >= min_distance**2
+        start = j + 1
+    return darts[kept].reshape(-1, 2)
 
 
 def pillars(

@@ -26,6 +26,8 @@ MuJoCo's contacts), and a touch counts as a collision like any obstacle within
 
 from __future__ import annotations
 
+import math
+
 from functools import partial
 
 import jax
@@ -268,6 +270,12 @@ def _n_periods(cfg: Config) -> int:
     return -(-cfg.n_ticks // cfg.perception_period)
 
 
+def _record_block(n_periods: int) -> int:
+    """Periods per record block of `rollout` (static): about sqrt(n_periods), which balances the
+    per-period writes of a block buffer against the per-block writes of the full one."""
+    return math.isqrt(n_periods - 1) + 1  # ceil(sqrt(n_periods)), n_periods >= 1
+
+
 def _trajectory(records: _Record, converged) -> Trajectory:
     """Flatten [periods, ticks, ...] records into a Trajectory over T ticks."""
     flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), records)
@@ -294,24 +302,44 @@ def rollout(
     cfg = comm.resolve(cfg, physics)
     carry0 = _initial_carry(params, cfg, world, key, perception_state, physics)
     n_periods = _n_periods(cfg)
+    block = _record_block(n_periods)
+    n_blocks = -(-n_periods // block)
     _, record_shape = jax.eval_shape(
         lambda: _period(params, cfg, world, key, 0, carry0, physics=physics)
     )
-    buffers = jax.tree_util.tree_map(
-        lambda s: jnp.zeros((n_periods,) + s.shape, s.dtype), record_shape
-    )
 
-    def cond(state):
-        k, carry, _ = state
+    def zeros(periods):
+        return jax.tree_util.tree_map(
+            lambda s: jnp.zeros((periods,) + s.shape, s.dtype), record_shape
+        )
+
+    def running(k, carry):
         return (k < n_periods) & ~carry.done
 
-    def body(state):
-        k, carry, bufs = state
+    def period_body(state):
+        k, carry, j, rows = state
         carry, rec = _period(params, cfg, world, key, k, carry, may_be_done=False, physics=physics)
-        bufs = jax.tree_util.tree_map(lambda b, r: b.at[k].set(r), bufs, rec)
-        return k + 1, carry, bufs
+        rows = jax.tree_util.tree_map(lambda b, r: b.at[j].set(r), rows, rec)
+        return k + 1, carry, j + 1, rows
 
-    k_end, final, buffers = jax.lax.while_loop(cond, body, (0, carry0, buffers))
+    def block_body(state):
+        # The periods of one block write a block-sized buffer, which is written into the full
+        # one once per block: under vmap a batched while loop selects its whole carry on every
+        # iteration, and a full t_max buffer in the per-period loop cost as much as the flight.
+        k, carry, b, bufs = state
+        k, carry, _, rows = jax.lax.while_loop(
+            lambda s: (s[2] < block) & running(s[0], s[1]), period_body, (k, carry, 0, zeros(block))
+        )  # fmt: skip
+        bufs = jax.tree_util.tree_map(
+            lambda full, part: jax.lax.dynamic_update_slice_in_dim(full, part, b * block, 0),
+            bufs, rows,
+        )  # fmt: skip
+        return k, carry, b + 1, bufs
+
+    k_end, final, _, buffers = jax.lax.while_loop(
+        lambda s: running(s[0], s[1]), block_body, (0, carry0, 0, zeros(n_blocks * block))
+    )
+    buffers = jax.tree_util.tree_map(lambda b: b[:n_periods], buffers)
     # Periods never run (the scenario had ended) hold the frozen final state, exactly what
     # running them would have recorded, so a scenario alone equals the same one in a batch.
     written = jnp.arange(n_periods) < k_end

@@ -812,6 +812,31 @@ def test_pillars_random_is_a_poisson_disk_field():
         world_lib.validate_world(scenarios.pillars(seed))
 
 
+def _dart_throwing_reference(rng, min_distance, n_darts, x_range, y_range, cap):
+    """Dart throwing as its definition reads: each dart tested in turn against the kept set."""
+    darts = rng.uniform([x_range[0], y_range[0]], [x_range[1], y_range[1]], (n_darts, 2))
+    kept = []
+    for p in darts:
+        if len(kept) == cap:
+            break
+        if all((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= min_distance**2 for q in kept):
+            kept.append(p)
+    return np.array(kept).reshape(-1, 2)
+
+
+@pytest.mark.parametrize(
+    "min_distance, n_darts, cap", [(4.5, 4000, 64), (4.5, 300, 64), (2.0, 4000, 25), (30.0, 50, 9)]
+)
+def test_poisson_disk_centres_equals_dart_throwing_one_by_one(min_distance, n_darts, cap):
+    """The vectorised sample is the one-dart-at-a-time sample, bit for bit (cap reached or
+    not, the field saturated or not)."""
+    for seed in range(3):
+        args = (min_distance, n_darts, (12.0, 42.0), (-15.0, 15.0), cap)
+        got = scenarios.poisson_disk_centres(np.random.default_rng(seed), *args)
+        want = _dart_throwing_reference(np.random.default_rng(seed), *args)
+        np.testing.assert_array_equal(got, want)
+
+
 def test_start_formations():
     """planar: one altitude layer (±0.2 m); cluster3d: the centre and 8 corners of a cube whose
     body diagonal is 2 x spacing, so every drone is `spacing` from the central one."""
