@@ -138,6 +138,11 @@ class Study:
         return grid(self.vary)
 
 
+def run_keys(base: jax.Array, runs) -> jax.Array:
+    """The noise keys of runs ``runs`` (ints): ``fold_in(base, run)`` each, in one call."""
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(base, np.asarray(runs, np.uint32))
+
+
 def world_seed(seed: int, run: int) -> int:
     return int(np.random.SeedSequence([seed, run]).generate_state(1)[0])
 
@@ -470,7 +475,7 @@ def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, items, n_devic
     batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(worlds)))
     base = jax.random.PRNGKey(study.seed)
     runs = list(ids) + [ids[-1]] * (size - len(ids))
-    keys = jnp.stack([jax.random.fold_in(base, r) for r in runs])
+    keys = run_keys(base, runs)
     physics = study.physics
     if study.vary or study.randomize:
         physics = chunk_physics(study, list(items) + [items[-1]] * (size - len(items)))

@@ -166,7 +166,7 @@ def fly(
             experiment.check_grid(cfg, w, name)
         padded = list(ids) + [ids[-1]] * (size - len(ids))  # as experiment._run_chunk pads
         batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(ids)))
-        keys = jnp.stack([jax.random.fold_in(base, r) for r in padded])
+        keys = experiment.run_keys(base, padded)
         m, traj = runner(study.params, batch, keys, study.physics)
         m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
         m["planner_converged"] = np.asarray(traj.planner_converged)

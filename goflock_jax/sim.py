@@ -27,7 +27,6 @@ MuJoCo's contacts), and a touch counts as a collision like any obstacle within
 from __future__ import annotations
 
 import math
-
 from functools import partial
 
 import jax

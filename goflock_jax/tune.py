@@ -203,7 +203,7 @@ def tuning_config(s: TuneSettings, exact: bool | None = None) -> Config:
 
 def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[World, jax.Array]:
     """Worlds and keys of runs 0..n-1 of ``goflock run --scenario S --seed SEED``."""
-    from goflock_jax.experiment import ScenarioSource, Study
+    from goflock_jax.experiment import ScenarioSource, Study, run_keys
 
     study = Study(
         params=make_params(), cfg=Config(), scenario=scenario, runs=n, seed=seed,
@@ -211,9 +211,7 @@ def scenario_worlds(scenario: str, n: int, seed: int, n_agents=None) -> tuple[Wo
     )  # fmt: skip
     source = ScenarioSource(study)
     worlds = world_lib.stack_worlds([source.world(r)[0] for r in range(n)])
-    base = jax.random.PRNGKey(seed)
-    keys = jnp.stack([jax.random.fold_in(base, r) for r in range(n)])
-    return worlds, keys
+    return worlds, run_keys(jax.random.PRNGKey(seed), range(n))
 
 
 def precompute_maps(params: Params, cfg: Config, worlds: World, keys, chunk: int = 8):

@@ -239,25 +239,29 @@ def make_world(
 
 def pad_world(world: World, capacity: tuple[int, int, int]) -> World:
     """Pad an unbatched world to a larger ``capacity`` (never shrinks)."""
+    return World(**{k: jnp.asarray(v) for k, v in _padded_fields(world, capacity).items()})
+
+
+def _padded_fields(world: World, capacity: tuple[int, int, int]) -> dict[str, np.ndarray]:
+    """`pad_world`'s fields as NumPy arrays."""
     nb, nc, ne = world.capacity
     tb, tc, te = capacity
     if tb < nb or tc < nc or te < ne:
         raise ValueError(f"cannot pad capacity {(nb, nc, ne)} down to {tuple(capacity)}")
 
     def pad(x, cap, row):
-        x = np.asarray(x)
         if x.shape[0] == cap:
-            return jnp.asarray(x)
+            return x
         extra = np.empty((cap - x.shape[0], *x.shape[1:]), x.dtype)
         extra[...] = row
-        return jnp.asarray(np.concatenate([x, extra]))
+        return np.concatenate([x, extra])
 
-    changes = {}
+    fields = {k: np.asarray(getattr(world, k)) for k in _fields()}
     for name, cap in [("box", tb), ("cyl", tc), ("ell", te)]:
         for f in [f for f in _PAD if f.startswith(name)] + [f"{name}_mask"]:
             row = False if f.endswith("mask") else _PAD[f]
-            changes[f] = pad(getattr(world, f), cap, row)
-    return World(**{**{k: getattr(world, k) for k in _fields()}, **changes})
+            fields[f] = pad(fields[f], cap, row)
+    return fields
 
 
 CAPACITY_MULTIPLE = 8  # fit_capacity rounds up to this, so most chunks of a study share a compile
@@ -328,8 +332,10 @@ def stack_worlds(worlds: Sequence[World]) -> World:
         )
     caps = np.max([w.capacity for w in worlds], axis=0)
     cap = tuple(int(c) for c in caps)
-    padded = [pad_world(w, cap) for w in worlds]
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded)
+    # stacked in NumPy, one transfer per field (jnp.stack of many small arrays costs ~16 ms per
+    # world in dispatches)
+    padded = [_padded_fields(w, cap) for w in worlds]
+    return World(**{k: jnp.asarray(np.stack([p[k] for p in padded])) for k in _fields()})
 
 
 def world_at(batched: World, i: int) -> World:

@@ -505,6 +505,8 @@ def test_stack_worlds_pads_and_vmaps():
     ]
     batch = world_lib.stack_worlds(ws)
     assert batch.capacity == (1, 2, 3) and batch.starts.shape == (3, 1, 3)
+    for name in world_lib._fields():
+        assert getattr(batch, name).dtype == getattr(ws[0], name).dtype, name
     pts = jnp.asarray(np.random.default_rng(8).uniform(-3, 3, (3, 3)), jnp.float32)
     batched = jax.jit(jax.vmap(geometry.signed_distance))(batch, pts)
     f = jax.jit(geometry.signed_distance)  # one compile per capacity
@@ -810,6 +812,15 @@ def test_pillars_random_is_a_poisson_disk_field():
     # every pillar world is valid (starts clear of obstacles, goal inside the bounds)
     for seed in range(3):
         world_lib.validate_world(scenarios.pillars(seed))
+
+
+def test_run_keys_are_fold_in_run_by_run():
+    from goflock_jax.experiment import run_keys
+
+    base = jax.random.PRNGKey(11)
+    runs = [0, 1, 7, 4096, 2**31 - 1]
+    want = np.stack([np.asarray(jax.random.fold_in(base, r)) for r in runs])
+    np.testing.assert_array_equal(np.asarray(run_keys(base, runs)), want)
 
 
 def _dart_throwing_reference(rng, min_distance, n_darts, x_range, y_range, cap):
