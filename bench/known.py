@@ -23,6 +23,10 @@ Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch si
   vmapped, ``rollout_scan`` vmapped and the while loop under ``lax.map`` (`loop_forms`);
 * the floor: the APF + point-mass tick alone with a given Percept, drone-steps per second, at
   9 drones x 256 scenarios over ``--devices`` devices;
+* a study through the CLI, ``goflock run --scenario pillars --runs R --chunk 256`` at its own
+  defaults (t_max 90 s, flights ending at arrival): drone-s per wall-s after the first chunk
+  (the chunks' own times in summary.json, host work included; drone-s from runs.csv's
+  durations of the runs after the first chunk);
 * peak resident memory (``ru_maxrss``), the CPU model and the load average before and after.
 """
 
@@ -34,7 +38,9 @@ import os
 import platform
 import resource
 import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 
 def _parse():
@@ -44,6 +50,9 @@ def _parse():
     ap.add_argument("--t-max", type=float, default=20.0, help="simulated seconds per rollout")
     ap.add_argument("--devices", type=int, default=2, help="host devices (cores) to shard over")
     ap.add_argument("--no-reference", action="store_true", help="skip the exhaustive run")
+    ap.add_argument("--study-runs", type=int, default=768,
+                    help="runs of the CLI study (chunks of 256; 0: skip it)")  # fmt: skip
+    ap.add_argument("--only-study", action="store_true", help="measure the CLI study alone")
     ap.add_argument("--json", default=None, metavar="FILE")
     return ap.parse_args()
 
@@ -214,6 +223,26 @@ def dataclass_replace(cfg, **kw):
     return with_settings(cfg, **kw)
 
 
+def study_rate(runs: int, chunk: int = 256) -> dict:
+    """Drone-s per wall-s of ``goflock run --scenario pillars`` after its first chunk."""
+    from goflock_jax import cli, experiment
+
+    with tempfile.TemporaryDirectory() as out:
+        cli.main(["run", "--scenario", "pillars", "--runs", str(runs), "--chunk", str(chunk),
+                  "--out", out, "--quiet"])  # fmt: skip
+        with open(Path(out) / "summary.json") as f:
+            timing = json.load(f)["timing_s"]["goflock"]
+        duration = experiment.read_runs(Path(out) / "runs.csv")["duration"]
+    later = timing["total"] - timing["first_chunk"]
+    drone_s = float(N_AGENTS * np.sum(duration[chunk:]))
+    return {
+        "runs": runs, "chunk": chunk, "chunks": timing["chunks"],
+        "first_chunk_s": timing["first_chunk"], "later_chunks_s": later,
+        "later_drone_seconds": drone_s, "mean_flight_s": float(np.mean(duration)),
+        "drone_seconds_per_second": drone_s / later,
+    }  # fmt: skip
+
+
 def floor_rate(
     scenario: str, batch: int, devices: int, n_ticks: int = 300, rounds: int = 3
 ) -> dict:
@@ -261,6 +290,12 @@ def main():
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": a.devices,
         "t_max": a.t_max, "n_agents": N_AGENTS, "pipeline": {}, "reference": {},
     }  # fmt: skip
+    if a.study_runs:
+        out["study"] = study_rate(a.study_runs)
+        print(f"CLI study: {out['study']['drone_seconds_per_second']:.0f} drone-s/s after the "
+              "first chunk", flush=True)  # fmt: skip
+    if a.only_study:
+        return _write(out, a.json)
     batches = [int(b) for b in a.batches.split(",")]
     for scenario in a.scenarios.split(","):
         rows = []
@@ -291,10 +326,14 @@ def main():
     best = out["pipeline"].get("pillars", [{}])[-1]
     out["drone_seconds_per_second"] = best.get("drone_seconds_per_second")
     out["floor_drone_seconds_per_second"] = out["floor"]["drone_steps_per_second"] / Config().nav_hz
+    return _write(out, a.json)
+
+
+def _write(out: dict, path: str | None) -> None:
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["load_after"] = os.getloadavg()
-    if a.json:
-        with open(a.json, "w") as f:
+    if path:
+        with open(path, "w") as f:
             json.dump(out, f, indent=1)
             f.write("\n")
 
