@@ -62,6 +62,8 @@ def _np_cyl_sd(p, c, r, z):
 
 def _np_ell_sd(p, c, radii, iters: int = 200):
     """Eberly's root by bisection in float64 (host-side, few points)."""
+    if c.shape[0] == 0:  # no ellipsoid: skip the 200 bisection steps on empty arrays
+        return np.zeros((p.shape[0], 0))
     y = np.abs(p[:, None, :] - c[None])
     e = np.broadcast_to(radii[None], y.shape)
     emin = e.min(-1, keepdims=True)

@@ -242,15 +242,16 @@ def poisson_disk_centres(rng, min_distance: float, n_darts: int, x_range, y_rang
     the next kept one is the first dart left (the same squared distances as testing each
     dart against the kept set in turn, so the same sample bit for bit)."""
     darts = rng.uniform([x_range[0], y_range[0]], [x_range[1], y_range[1]], (n_darts, 2))
+    x, y = darts[:, 0], darts[:, 1]
     allowed = np.ones(n_darts, bool)
     kept, start = [], 0
-    while len(kept) < cap:
-        left = np.flatnonzero(allowed[start:])
-        if left.size == 0:
+    while len(kept) < cap and start < n_darts:
+        j = start + int(np.argmax(allowed[start:]))
+        if not allowed[j]:
             break
-        j = start + int(left[0])
         kept.append(j)
-        allowed &= np.sum((darts - darts[j]) ** 2, axis=1) >= min_distance**2
+        dx, dy = x[j + 1 :] - x[j], y[j + 1 :] - y[j]
+        allowed[j + 1 :] &= dx * dx + dy * dy >= min_distance**2
         start = j + 1
     return darts[kept].reshape(-1, 2)
 
