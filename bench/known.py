@@ -235,7 +235,11 @@ def study_rate(runs: int, chunk: int = 256) -> dict:
         duration = experiment.read_runs(Path(out) / "runs.csv")["duration"]
     later = timing["total"] - timing["first_chunk"]
     drone_s = float(N_AGENTS * np.sum(duration[chunk:]))
+    # a group of scenarios flies until its last one ends: the share of its ticks that fly
+    groups = duration[: len(duration) // sim.CPU_KNOWN_GROUP * sim.CPU_KNOWN_GROUP]
+    groups = groups.reshape(-1, sim.CPU_KNOWN_GROUP)
     return {
+        "group_occupancy": float(groups.mean() / groups.max(axis=1).mean()),
         "runs": runs, "chunk": chunk, "chunks": timing["chunks"],
         "first_chunk_s": timing["first_chunk"], "later_chunks_s": later,
         "later_drone_seconds": drone_s, "mean_flight_s": float(np.mean(duration)),

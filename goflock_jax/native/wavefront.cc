@@ -362,12 +362,18 @@ inline float at(const float* d, const Grid& g, int64_t i, int64_t j, int64_t k) 
 }
 
 // Index of the neighbour minimising d + cost (first on ties, 0 if all are +inf) and its d.
+// `linear` (optional): the offsets as flat index steps in this grid, used when every
+// neighbour is inside it (the same values as `at`, without its bounds checks).
 inline int best_neighbour(const float* d, const Grid& g, const int32_t* c, const Offsets& t,
-                          float* d_best) {
+                          float* d_best, const int64_t* linear = nullptr) {
   int best = 0;
   float best_score = kInf, best_d = kInf;
+  const bool interior = linear != nullptr && c[0] >= 1 && c[1] >= 1 && c[2] >= 1 &&
+                        c[0] < g.nx - 1 && c[1] < g.ny - 1 && c[2] < g.nz - 1;
+  const float* centre = d + (c[0] * g.ny + c[1]) * g.nz + c[2];
   for (int n = 0; n < t.n; ++n) {
-    const float dn = at(d, g, c[0] + t.o[n][0], c[1] + t.o[n][1], c[2] + t.o[n][2]);
+    const float dn = interior ? centre[linear[n]]
+                              : at(d, g, c[0] + t.o[n][0], c[1] + t.o[n][1], c[2] + t.o[n][2]);
     const float score = dn + t.cost[n];
     if (score < best_score || n == 0) best = n, best_score = score, best_d = dn;
   }
@@ -378,6 +384,9 @@ inline int best_neighbour(const float* d, const Grid& g, const int32_t* c, const
 void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_steps, int32_t* path) {
   static const Offsets k26 = make_offsets(-1, 1, true);
   static const Offsets k125 = make_offsets(-2, 2, false);
+  int64_t linear26[26];
+  for (int n = 0; n < k26.n; ++n)
+    linear26[n] = (k26.o[n][0] * g.ny + k26.o[n][1]) * g.nz + k26.o[n][2];
   int32_t c[3];
   const int64_t dims[3] = {g.nx, g.ny, g.nz};
   for (int a = 0; a < 3; ++a)
@@ -391,7 +400,7 @@ void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_step
       if (d_best + k125.cost[n] < kInf)
         for (int a = 0; a < 3; ++a) c[a] += k125.o[n][a];
     } else {
-      const int n = best_neighbour(d, g, c, k26, &d_best);
+      const int n = best_neighbour(d, g, c, k26, &d_best, linear26);
       if (d_best < here)
         for (int a = 0; a < 3; ++a) c[a] += k26.o[n][a];
       else {  // stopped: it stays put for good (a strict decrease is needed to move)
