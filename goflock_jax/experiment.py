@@ -138,9 +138,13 @@ class Study:
         return grid(self.vary)
 
 
+_fold_in_each = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(None, 0)))
+
+
 def run_keys(base: jax.Array, runs) -> jax.Array:
-    """The noise keys of runs ``runs`` (ints): ``fold_in(base, run)`` each, in one call."""
-    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(base, np.asarray(runs, np.uint32))
+    """The noise keys of runs ``runs`` (ints): ``fold_in(base, run)`` each, in one compiled call
+    (one compile per count)."""
+    return _fold_in_each(base, np.asarray(runs, np.uint32))
 
 
 def world_seed(seed: int, run: int) -> int:
