@@ -322,10 +322,15 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
                 (p, r) for p in points for r in my_runs
                 if (controller, point_label(p), r) not in done
             ]  # fmt: skip
-            for start in range(0, len(todo), study.chunk):
-                ids = todo[start : start + study.chunk]
+            chunks = [todo[s : s + study.chunk] for s in range(0, len(todo), study.chunk)]
+            ready = _prepare_chunk(study, source, chunks[0], n_devices) if chunks else None
+            for i, ids in enumerate(chunks):
                 t0 = time.perf_counter()
-                new_rows, trajs = _run_chunk(study, cfg, source, ids, n_devices)
+                flying = _launch_chunk(study, cfg, ready, n_devices)
+                # the next chunk's worlds are built while this one flies (dispatch is async)
+                if i + 1 < len(chunks):
+                    ready = _prepare_chunk(study, source, chunks[i + 1], n_devices)
+                new_rows, trajs = _chunk_rows(study, cfg, *flying)
                 timing.setdefault(controller, []).append(time.perf_counter() - t0)
                 for run, traj in trajs.items():
                     figure_runs[(controller, run)] = traj
@@ -467,28 +472,42 @@ def chunk_physics(study: Study, items: list[tuple[dict, int]]) -> Physics:
     return dataclasses.replace(study.physics, **batched)
 
 
-def _run_chunk(study: Study, cfg: Config, source: ScenarioSource, items, n_devices):
-    """Fly a chunk of (grid point, run) items; their rows and the figure's trajectories."""
+def _prepare_chunk(study: Study, source: ScenarioSource, items, n_devices) -> dict:
+    """The host side of a chunk of (grid point, run) items: its worlds (validated), the padded
+    batch, the noise keys and the physics rows."""
     ids = [r for _, r in items]
     worlds, names = zip(*(source.world(r) for r in ids), strict=True)
     for w, name in zip(worlds, names, strict=True):
         world_lib.validate_world(w)
-        check_grid(cfg, w, name)
+        check_grid(study.cfg, w, name)
     # Padding (copies of the last scenario, results dropped) keeps one compiled shape.
     size = parallel.padded_chunk(study.chunk, n_devices)
     batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(worlds)))
-    base = jax.random.PRNGKey(study.seed)
     runs = list(ids) + [ids[-1]] * (size - len(ids))
-    keys = run_keys(base, runs)
+    keys = run_keys(jax.random.PRNGKey(study.seed), runs)
     physics = study.physics
     if study.vary or study.randomize:
         physics = chunk_physics(study, list(items) + [items[-1]] * (size - len(items)))
-    m, traj = parallel.chunk_runner(cfg, n_devices)(study.params, batch, keys, physics)
+    return dict(items=items, ids=ids, worlds=worlds, names=names, batch=batch, keys=keys,
+                physics=physics)  # fmt: skip
+
+
+def _launch_chunk(study: Study, cfg: Config, chunk: dict, n_devices):
+    """Start flying a prepared chunk: (chunk, metrics, trajectories), not yet computed."""
+    m, traj = parallel.chunk_runner(cfg, n_devices)(
+        study.params, chunk["batch"], chunk["keys"], chunk["physics"]
+    )
+    return chunk, m, traj
+
+
+def _chunk_rows(study: Study, cfg: Config, chunk: dict, m, traj):
+    """A flown chunk's rows and the figure's trajectories (waits for the flights)."""
+    items, ids, worlds, physics = chunk["items"], chunk["ids"], chunk["worlds"], chunk["physics"]
     m = {k: np.asarray(v) for k, v in dataclasses.asdict(m).items()}
     m["planner_converged"] = np.asarray(traj.planner_converged)
     rows, trajs = [], {}
     first_point = study.points[0]
-    for i, (run, name) in enumerate(zip(ids, names, strict=True)):
+    for i, (run, name) in enumerate(zip(ids, chunk["names"], strict=True)):
         values = {k: v[i] for k, v in m.items()}
         varied = {**items[i][0]}
         varied.update({k: float(getattr(physics, k)[i]) for k in study.randomize})

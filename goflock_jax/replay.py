@@ -164,7 +164,7 @@ def fly(
         for w, name in zip(worlds, names, strict=True):
             world_lib.validate_world(w)
             experiment.check_grid(cfg, w, name)
-        padded = list(ids) + [ids[-1]] * (size - len(ids))  # as experiment._run_chunk pads
+        padded = list(ids) + [ids[-1]] * (size - len(ids))  # as experiment._prepare_chunk pads
         batch = world_lib.stack_worlds(list(worlds) + [worlds[-1]] * (size - len(ids)))
         keys = experiment.run_keys(base, padded)
         m, traj = runner(study.params, batch, keys, study.physics)
