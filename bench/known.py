@@ -199,7 +199,8 @@ def _w1(cfg, w, known, p):
 def loop_forms(scenario: str, batch: int, t_max: float) -> dict:
     """Seconds per call of the batch's rollouts on one device in three loop forms (the same
     trajectories): `sim.rollout` vmapped (the studies' form: a while loop over periods whose
-    batched condition selects the carry and the record buffers every period), `sim.rollout_scan`
+    batched condition selects the carry and a block's records every period, the full record
+    buffers once a block), `sim.rollout_scan`
     vmapped (every period, records stacked by the scan, no select) and `sim.rollout` under
     ``lax.map`` (scenarios one after another, nothing batched)."""
     cfg = config(scenario, t_max)
