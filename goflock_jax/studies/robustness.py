@@ -1,6 +1,6 @@
 """The robustness page (docs/robustness.md) from a robustness sweep's outputs.
 
-    python -m goflock_jax.studies.robustness [--results results/robustness]
+    python -m goflock_jax.studies.robustness [--results results/robustness [DIR ...]]
         [--sweep sweeps/robustness.toml] [--out docs/robustness.md]
 
 A robustness sweep (``page = "robustness"``, docs/sweeps.md) has one cell per world and factor,
@@ -16,6 +16,11 @@ so every number on the page comes from that file. Nothing is specific to a facto
 A factor is the varied field plus the cell's other Physics fields that are not at their
 defaults: a cell varying ``pos_noise_std`` with ``comm_hz = 10`` is the factor
 "pos_noise_std @ comm_hz=10", its own figure beside the plain "pos_noise_std".
+
+Several results folders (the same sweep file run again with other ``--controllers`` or more
+``--runs`` into another ``--out``) merge cell by cell: a point (world, factor, controller,
+value) present in several takes each run id once, and only when their study.json agree on all
+but the controllers and the run count; the page's header lists each folder's command.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from goflock_jax import metrics
-from goflock_jax.experiment import read_runs
+from goflock_jax.experiment import _resumable, read_runs
 from goflock_jax.physics import PHYSICS_UNITS, default_physics, physics_to_dict
 from goflock_jax.studies.report import LABEL, wilson
 from goflock_jax.studies.sweep import _merge, cell_specs
@@ -81,57 +86,135 @@ def point_key(world: str, factor: str, controller: str, value) -> str:
     return f"{world}|{factor}|{controller}|{value_text(value)}"
 
 
-def collect(results: Path, sweep_path: Path) -> dict:
-    """DATA of the sweep's outputs in RESULTS (the cells that have run)."""
+def _folders(results) -> list[Path]:
+    """RESULTS as a list of folders (one path or several)."""
+    return [Path(r) for r in ([results] if isinstance(results, (str, Path)) else results)]
+
+
+def _record(folder: Path) -> dict:
+    """A results folder's sweep.json: its command, total wall time and machine."""
+    path = folder / "sweep.json"
+    rec = json.loads(path.read_text()) if path.exists() else {}
+    return {"folder": str(folder), "command": rec.get("command", ""),
+            "wall_s": rec.get("wall_s_total"), "machine": rec.get("machine", {})}  # fmt: skip
+
+
+def _comparable(study: dict) -> dict:
+    """What two folders' study.json must share for a point present in both to merge: all but
+    the controllers, the run count (run r is the same flight at any count) and the varied
+    values (run r at a value is the same flight whatever the cell's other values). Read as
+    --resume reads it (older files normalised, the kernels left out: they give the same
+    numbers)."""
+    same = _resumable(study)
+    del same["controllers"], same["vary"]
+    same["config"] = {k: v for k, v in same["config"].items() if k != "controller"}
+    return same
+
+
+def _difference(a, b, name=""):
+    """(dotted field, value in a, value in b) of the first field where a and b differ, or
+    None when they are equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            found = _difference(a.get(key), b.get(key), f"{name}.{key}" if name else key)
+            if found:
+                return found
+        return None
+    return None if a == b else (name, a, b)
+
+
+def collect(results, sweep_path: Path) -> dict:
+    """DATA of the sweep's outputs in RESULTS, one folder or several (the cells that have run
+    in each). The folders' cells merge: a point (world, factor, controller, value) in several
+    folders takes each run id once (the first folder's row), and only from folders whose
+    study.json agree (`_comparable`); otherwise a ValueError names both and the field."""
+    folders = _folders(results)
     top = tomllib.loads(sweep_path.read_text())
     data = {"sweep": top.get("name", sweep_path.stem), "target_runs": top.get("runs"),
-            "worlds": [], "factors": {}, "controllers": [], "cells": {}, "points": {}}  # fmt: skip
-    record = results / "sweep.json"
-    if record.exists():
-        rec = json.loads(record.read_text())
-        data["command"], data["wall_s"] = rec.get("command", ""), rec.get("wall_s_total")
-        data["machine"] = rec.get("machine", {})
+            "worlds": [], "factors": {}, "controllers": [], "cells": {}, "points": {},
+            "records": [_record(f) for f in folders]}  # fmt: skip
+    runs: dict[str, dict] = {}  # point key -> {run id: (success, CS, AV)}
+    owner: dict[str, tuple] = {}  # point key -> (the cell folder first holding it, _comparable)
+    rows: dict[str, dict] = {}  # the cells table: label -> a cell's settings and point keys
     for key in _cells(sweep_path):
-        folder = results / key
-        if not (folder / "study.json").exists():
-            continue
-        study = json.loads((folder / "study.json").read_text())
-        if len(study.get("vary", {})) != 1:
-            raise ValueError(
-                f"{folder}: a robustness cell varies exactly one Physics field (vary = {{ FIELD "
-                f"= [values] }}); this one varies {list(study.get('vary', {}))}"
+        for results_folder in folders:
+            folder = results_folder / key
+            if not (folder / "study.json").exists():
+                continue
+            study = json.loads((folder / "study.json").read_text())
+            if len(study.get("vary", {})) != 1:
+                raise ValueError(
+                    f"{folder}: a robustness cell varies exactly one Physics field (vary = {{ "
+                    f"FIELD = [values] }}); this one varies {list(study.get('vary', {}))}"
+                )
+            ((field, values),) = study["vary"].items()
+            factor = factor_label(field, study["physics"])
+            world = study["scenario"] or ",".join(Path(f).name for f in study["world_files"])
+            cfg = study["config"]
+            settings = {
+                "world": world, "factor": factor, "agents": study["n_agents"],
+                "perception": cfg["perception"], "collision_response": cfg["collision_response"],
+                "t_max": cfg["t_max"], "phi_max": study["params"]["phi_max"],
+                "physics": study["physics"], "randomize": study.get("randomize", {}),
+            }  # fmt: skip
+            # the same cell from another folder is the same row, unless it flew other settings
+            label = next(
+                (k for k, r in rows.items() if r["key"] == key and r["settings"] == settings),
+                key if key not in rows else f"{key} ({results_folder})",
             )
-        ((field, values),) = study["vary"].items()
-        factor = factor_label(field, study["physics"])
-        world = study["scenario"] or ",".join(Path(f).name for f in study["world_files"])
-        cfg = study["config"]
-        data["cells"][key] = {
-            "world": world, "factor": factor, "runs": study["runs"], "agents": study["n_agents"],
-            "perception": cfg["perception"], "collision_response": cfg["collision_response"],
-            "t_max": cfg["t_max"], "phi_max": study["params"]["phi_max"],
-            "physics": study["physics"], "randomize": study.get("randomize", {}),
-        }  # fmt: skip
-        data["worlds"] += [world] if world not in data["worlds"] else []
-        data["controllers"] += [c for c in study["controllers"] if c not in data["controllers"]]
-        known = data["factors"].setdefault(factor, [])
-        data["factors"][factor] = sorted(set(known) | set(values))
-        cols = read_runs(folder / "runs.csv")
-        for controller in study["controllers"]:
-            for value in values:
-                mask = (cols["controller"] == controller) & (
-                    cols[field].astype(np.float32) == np.float32(value)
-                ) if cols else np.zeros(0, bool)  # fmt: skip
-                data["points"][point_key(world, factor, controller, value)] = _point(cols, mask)
+            row = rows.setdefault(label, {"key": key, "settings": settings, "points": []})
+            data["worlds"] += [world] if world not in data["worlds"] else []
+            data["controllers"] += [c for c in study["controllers"] if c not in data["controllers"]]
+            known = data["factors"].setdefault(factor, [])
+            data["factors"][factor] = sorted(set(known) | set(values))
+            cols = read_runs(folder / "runs.csv")
+            same = _comparable(study)
+            for controller in study["controllers"]:
+                for value in values:
+                    point = point_key(world, factor, controller, value)
+                    if point in owner:
+                        _check_mergeable(owner[point], (folder, same), controller, field, value)
+                    owner.setdefault(point, (folder, same))
+                    row["points"] += [point] if point not in row["points"] else []
+                    mask = (cols["controller"] == controller) & (
+                        cols[field].astype(np.float32) == np.float32(value)
+                    ) if cols else np.zeros(0, bool)  # fmt: skip
+                    flown = runs.setdefault(point, {})
+                    for i in np.flatnonzero(mask):
+                        run = int(cols["run"][i])
+                        flown.setdefault(run, (cols["success"][i], cols["CS"][i], cols["AV"][i]))
+    for point, flown in runs.items():
+        data["points"][point] = _point([flown[r] for r in sorted(flown)])
+    for label, row in rows.items():
+        counts = sorted({data["points"][p]["n"] for p in row["points"]})
+        text = counts[0] if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
+        data["cells"][label] = {**row["settings"], "runs": text}
     return data
 
 
-def _point(cols: dict, mask: np.ndarray) -> dict:
-    n = int(mask.sum())
-    k = int(cols["success"][mask].sum()) if n else 0
+def _check_mergeable(first: tuple, other: tuple, controller: str, field: str, value) -> None:
+    """A point held by two folders merges only when their studies agree (`_comparable`)."""
+    (folder_a, same_a), (folder_b, same_b) = first, other
+    found = _difference(same_a, same_b)
+    if found:
+        name, a, b = found
+        raise ValueError(
+            f"{folder_a} and {folder_b} both hold {controller} at {field} = {value_text(value)}, "
+            f"but their study.json differ in {name} ({a!r} and {b!r}): runs of one point merge "
+            "only from the same study (all but the controllers and the run count); give one of "
+            "the folders, or rerun it with the other's settings"
+        )
+
+
+def _point(flown: list) -> dict:
+    """The counts and intervals of one point from its runs' (success, CS, AV)."""
+    n = len(flown)
+    success, cs, av = (np.array(col) for col in zip(*flown, strict=True)) if n else ([],) * 3
+    k = int(np.sum(success)) if n else 0
     return {
         "n": n, "successes": k, "success_rate": k / n if n else None,
         "success_ci": list(wilson(k, n)) if n else [None, None],
-        **{m: metrics.mean_std_ci(cols[m][mask] if n else []) for m in ("CS", "AV")},
+        "CS": metrics.mean_std_ci(cs), "AV": metrics.mean_std_ci(av),
     }  # fmt: skip
 
 
@@ -217,9 +300,27 @@ def _runs_text(data: dict) -> str:
         f"{counts[0]} to {counts[-1]} runs per point")  # fmt: skip
 
 
+def _record_text(record: dict) -> str:
+    """A results folder's command, with its wall time and machine when recorded."""
+    wall, machine = record.get("wall_s"), record.get("machine", {})
+    return f"`{record.get('command') or 'not recorded'}`" + (
+        f", {wall / 60:.1f} min on {machine.get('cpu_count')} CPU cores "
+        f"(jax {machine.get('jax')})" if wall else "")  # fmt: skip
+
+
+def _records_text(records: list[dict]) -> str:
+    if len(records) == 1:
+        return "Command: " + _record_text(records[0])
+    return "Commands, one per results folder: " + "; ".join(
+        f"`{r['folder']}`: {_record_text(r)}" for r in records
+    )
+
+
 def build(data: dict, figures: str) -> str:
     """The page's Markdown from DATA; ``figures`` is the figures' folder relative to it."""
     runs = _runs_text(data)
+    # one record per results folder (a data file from before several folders: its own keys)
+    records = data.get("records") or [data]
     lines = [
         "# Robustness: success, CS and AV against the realism factors",
         "",
@@ -234,14 +335,12 @@ def build(data: dict, figures: str) -> str:
         "is one of those.",
         "",
         f"**This run: {runs}** (the sweep file's target: {data['target_runs']} per point). "
-        f"Command: `{data.get('command') or 'not recorded'}`"
-        + (f", {data['wall_s'] / 60:.1f} min on {data['machine'].get('cpu_count')} CPU cores "
-           f"(jax {data['machine'].get('jax')})" if data.get("wall_s") else "")
-        + ". The settings each cell flew:",
+        + _records_text(records) + ". The settings each cell flew:",
         "",
     ]  # fmt: skip
     counts = [p["n"] for p in data["points"].values()]
-    if not counts or min(counts) < (data["target_runs"] or 0) or "--set" in data.get("command", ""):
+    changed = any("--set" in (r.get("command") or "") for r in records)
+    if not counts or min(counts) < (data["target_runs"] or 0) or changed:
         lines[-2] = (
             "**These runs are below the sweep file's target or changed its settings (`--set` "
             "above): they test this page's generator and are not the study's results.** "
@@ -306,18 +405,26 @@ NOTES_FILE = "robustness-notes.md"
 
 
 def write(results, sweep, out, figures: bool = True) -> int:
-    """Collect RESULTS (if given) into OUT's folder/robustness/data.json, then write the page
+    """Collect RESULTS (if given: a folder or a list of them) into
+    OUT's folder/robustness/data.json, then write the page
     and (with ``figures``) the figures from that file; a robustness-notes.md beside OUT is
     appended as the page's last section."""
     out, sweep = Path(out), Path(sweep)
     folder = out.parent / "robustness"
     data_path = folder / "data.json"
     if results is not None:
+        folders = _folders(results)
+        for i, given in enumerate(folders):
+            if not given.is_dir():
+                raise ValueError(f"--results {given}: no such folder")
+            if given.resolve() in [f.resolve() for f in folders[:i]]:
+                raise ValueError(f"--results {given}: given twice")
         if not sweep.is_file():
             raise ValueError(f"--sweep {sweep}: no such file")
-        data = collect(Path(results), sweep)
+        data = collect(folders, sweep)
         if not data["cells"]:
-            raise ValueError(f"--results {results}: no cell of {sweep} has run there")
+            names = " ".join(map(str, folders))
+            raise ValueError(f"--results {names}: no cell of {sweep} has run there")
         folder.mkdir(parents=True, exist_ok=True)
         data_path.write_text(json.dumps(data, indent=1) + "\n")
     if not data_path.exists():
@@ -339,9 +446,11 @@ def main(argv=None) -> int:
                                      description=__doc__.split("\n\n")[0])  # fmt: skip
     parser.add_argument(
         "--results",
+        nargs="+",
         default=None,
         metavar="DIR",
-        help="the sweep's output folder (default: rebuild from the data file)",
+        help="the sweep's output folder, or several (their cells merge: e.g. more controllers "
+        "or runs flown into a second --out); default: rebuild from the data file",
     )
     parser.add_argument("--sweep", default="sweeps/robustness.toml")
     parser.add_argument("--out", default="docs/robustness.md")  # fmt: skip
