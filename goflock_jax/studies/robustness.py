@@ -334,6 +334,13 @@ def build(data: dict, figures: str) -> str:
         "hardware operating point (UWB positions with ~0.5 m noise at 10 Hz) where the factor "
         "is one of those.",
         "",
+        f"To regenerate: `goflock sweep sweeps/{data['sweep']}.toml --out DIR` (`--resume "
+        "--runs N` extends its cells to N runs), then `python -m goflock_jax.studies.robustness "
+        "--results DIR`. Other controllers can fly into a second folder (`--out DIR2 "
+        "--controllers olfati-saber,vasarhelyi`) and `--results DIR DIR2` merges the folders "
+        "cell by cell: a point in both takes each run id once, and only when their study.json "
+        "agree on all but the controllers and the run count.",
+        "",
         f"**This run: {runs}** (the sweep file's target: {data['target_runs']} per point). "
         + _records_text(records) + ". The settings each cell flew:",
         "",
