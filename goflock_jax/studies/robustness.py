@@ -201,8 +201,7 @@ def _check_mergeable(first: tuple, other: tuple, controller: str, field: str, va
         raise ValueError(
             f"{folder_a} and {folder_b} both hold {controller} at {field} = {value_text(value)}, "
             f"but their study.json differ in {name} ({a!r} and {b!r}): runs of one point merge "
-            "only from the same study (all but the controllers and the run count); give one of "
-            "the folders, or rerun it with the other's settings"
+            "only from the same study (all but the controllers and the run count may differ)"
         )
 
 
