@@ -11,6 +11,7 @@ import pytest
 
 from goflock_jax import cli, geometry, metrics, scenarios
 from goflock_jax import world as world_lib
+from goflock_jax.experiment import RUN_FIELDS
 from goflock_jax.params import make_config, make_params, params_to_dict
 from goflock_jax.studies import report
 from goflock_jax.studies.sweep import load_sweep
@@ -332,3 +333,31 @@ def test_the_documented_example_is_a_valid_sweep_file(tmp_path, world_file):
     assert noisy.controllers == ("baseline", "goflock") and noisy.runs == 50
     mine = sweep.cells["my-worlds"].study
     assert mine.runs == 10 and mine.scenario is None and len(mine.world_files) == 1
+
+
+def test_resume_with_more_controllers_flies_only_the_added_ones(tmp_path):
+    """--resume with a controller more than the folder holds: the row there (made up, so a
+    second flight of it would show) stays as it was, and the added controller's rows equal
+    those of a sweep of it alone; a resume that changes anything else is still an error."""
+    # ablation-3 is added: the test above has compiled its program (the same static shapes)
+    text = TINY_ABLATION.replace('["ablation-3"]', '["ablation-2", "ablation-3"]')
+    path = _write(tmp_path, text)
+    argv = ["sweep", str(path), "--runs", "1", "--quiet"]
+    out, alone = tmp_path / "out" / "pillar-known", tmp_path / "alone"
+    out.mkdir(parents=True)
+    held = load_sweep(path, runs=1, controllers="ablation-2").cells["pillar-known"].study
+    (out / "study.json").write_text(json.dumps(held.describe()))
+    flags = ("success", "arrived", "planner_converged", "collision", "obstacle_collision")
+    made_up = {f: "0.5" for f in RUN_FIELDS} | {f: str(f in flags[:3]) for f in flags} | {
+        "controller": "ablation-2", "run": "0", "world": "pillar", "collision_response": "contact",
+        "interagent_collision": "False"}  # fmt: skip
+    with (out / "runs.csv").open("w", newline="") as f:
+        csv.DictWriter(f, fieldnames=RUN_FIELDS).writeheader()
+        csv.DictWriter(f, fieldnames=RUN_FIELDS).writerow(made_up)
+    resume = argv + ["--out", str(out.parent), "--resume"]
+    assert cli.main(resume + ["--set", "t_max=3"]) == 2  # another study: not resumed
+    assert cli.main(resume) == 0
+    assert cli.main(argv + ["--out", str(alone), "--controllers", "ablation-3"]) == 0
+    assert _rows(out / "runs.csv") == [made_up] + _rows(alone / "pillar-known" / "runs.csv")
+    assert json.loads((out / "study.json").read_text())["controllers"] == [
+        "ablation-2", "ablation-3"]  # fmt: skip

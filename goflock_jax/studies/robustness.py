@@ -334,11 +334,12 @@ def build(data: dict, figures: str) -> str:
         "is one of those.",
         "",
         f"To regenerate: `goflock sweep sweeps/{data['sweep']}.toml --out DIR` (`--resume "
-        "--runs N` extends its cells to N runs), then `python -m goflock_jax.studies.robustness "
-        "--results DIR`. Other controllers can fly into a second folder (`--out DIR2 "
-        "--controllers olfati-saber,vasarhelyi`) and `--results DIR DIR2` merges the folders "
-        "cell by cell: a point in both takes each run id once, and only when their study.json "
-        "agree on all but the controllers and the run count.",
+        "--runs N` extends its cells to N runs, `--resume --controllers ...` to more of the "
+        "file's controllers), then `python -m goflock_jax.studies.robustness --results DIR`. "
+        "Other controllers or runs can also fly into a second folder (`--out DIR2 --controllers "
+        "olfati-saber,vasarhelyi`) and `--results DIR DIR2` merges the folders cell by cell: a "
+        "point in both takes each run id once, and only when their study.json agree on all but "
+        "the controllers and the run count.",
         "",
         f"**This run: {runs}** (the sweep file's target: {data['target_runs']} per point). "
         + _records_text(records) + ". The settings each cell flew:",

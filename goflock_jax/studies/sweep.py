@@ -1,6 +1,7 @@
 """Studies as declarative files: a sweep file (TOML, see docs/sweeps.md) names its cells, each
 one `experiment.Study` run into ``OUT/<cell>/`` with `experiment.run_study` (incremental
-``runs.csv``, ``summary.json``, ``figure.png``; ``resume`` continues an interrupted sweep).
+``runs.csv``, ``summary.json``, ``figure.png``; ``resume`` continues an interrupted sweep, or
+extends it to more runs or controllers).
 ``OUT/sweep.json`` records the command, the measured wall time per cell (summed over resumed
 sessions) and the machine.
 
@@ -27,7 +28,7 @@ import jax
 from goflock_jax import geometry, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta
-from goflock_jax.experiment import Study, format_table, run_study
+from goflock_jax.experiment import Study, _resumable, _write_atomic, format_table, run_study
 from goflock_jax.params import (
     CONTROLLERS,
     PlannerConfig,
@@ -313,12 +314,30 @@ def run_sweep(
     summaries, wall = {}, dict(previous.get("wall_s", {}))
     for key, cell in sweep.cells.items():
         t0 = time.perf_counter()
+        if resume:
+            _add_controllers(cell.study, out / key)
         summaries[key] = run_study(cell.study, out / key, resume=resume, progress=progress)
         wall[key] = wall.get(key, 0.0) * bool(resume) + time.perf_counter() - t0
         if summaries[key]:  # empty on the worker processes of a multi-process run
             print(f"\n== {sweep.name}/{key} ({wall[key]:.0f} s)\n{format_table(summaries[key])}")
         _write_record(record_path, sweep, command, wall)
     return summaries
+
+
+def _add_controllers(study: Study, folder: Path) -> None:
+    """--resume with more controllers than FOLDER's study flew, all else the same: its
+    study.json is given the longer list, so that `run_study` resumes it and flies only the
+    added controllers' runs (the rows there stay). Any other difference is left to
+    run_study's check. On one process only, where nothing else reads study.json meanwhile."""
+    path = folder / "study.json"
+    if jax.process_count() > 1 or not path.exists():
+        return
+    previous = json.loads(path.read_text())
+    wanted = json.loads(json.dumps(study.describe()))
+    added = {**previous, "controllers": wanted["controllers"]}
+    more = set(previous.get("controllers", [])) < set(wanted["controllers"])
+    if more and _resumable(added) == _resumable(wanted):
+        _write_atomic(path, json.dumps(added, indent=2) + "\n")
 
 
 def _write_record(path: Path, sweep: Sweep, command: str, wall: dict) -> None:
