@@ -16,6 +16,7 @@ from scipy import stats
 
 from goflock_jax.experiment import RUN_FIELDS
 from goflock_jax.studies import robustness
+from goflock_jax.studies.report import LABEL
 from goflock_jax.studies.sweep import load_sweep
 from goflock_jax.variation import value_text
 
@@ -123,10 +124,8 @@ def test_folders_of_different_controllers_merge(tmp_path, sweep_path):
     assert list(data["cells"]) == [NOISE, "pillars/comm_delay"]  # one row per cell
     assert f"`{tmp_path / 'a'}`: `goflock sweep rob.toml --out {tmp_path / 'a'}`, 1.5 min" in text
     assert f"`{tmp_path / 'b'}`: `goflock sweep rob.toml --out {tmp_path / 'b'}`, 1.5 min" in text
-    assert (
-        "| pillars | olfati-saber | 0.5 | 5 |" in text
-        and "| pillars | GO-Flock | 0.5 | 3 |" in text
-    )
+    for controller, n in (("olfati-saber", 5), ("goflock", 3)):  # each point's own count
+        assert f"| pillars | {LABEL.get(controller, controller)} | 0.5 | {n} |" in text
     assert "3 to 5 runs per point" in text
 
 
