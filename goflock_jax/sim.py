@@ -325,18 +325,19 @@ def rollout(
         # The periods of one block write a block-sized buffer, which is written into the full
         # one once per block: under vmap a batched while loop selects its whole carry on every
         # iteration, and a full t_max buffer in the per-period loop cost as much as the flight.
-        k, carry, b, bufs = state
+        first, carry, bufs = state
         k, carry, _, rows = jax.lax.while_loop(
-            lambda s: (s[2] < block) & running(s[0], s[1]), period_body, (k, carry, 0, zeros(block))
+            lambda s: (s[2] < block) & running(s[0], s[1]), period_body,
+            (first, carry, 0, zeros(block)),
         )  # fmt: skip
         bufs = jax.tree_util.tree_map(
-            lambda full, part: jax.lax.dynamic_update_slice_in_dim(full, part, b * block, 0),
+            lambda full, part: jax.lax.dynamic_update_slice_in_dim(full, part, first, 0),
             bufs, rows,
         )  # fmt: skip
-        return k, carry, b + 1, bufs
+        return k, carry, bufs
 
-    k_end, final, _, buffers = jax.lax.while_loop(
-        lambda s: running(s[0], s[1]), block_body, (0, carry0, 0, zeros(n_blocks * block))
+    k_end, final, buffers = jax.lax.while_loop(
+        lambda s: running(s[0], s[1]), block_body, (0, carry0, zeros(n_blocks * block))
     )
     buffers = jax.tree_util.tree_map(lambda b: b[:n_periods], buffers)
     # Periods never run (the scenario had ended) hold the frozen final state, exactly what
