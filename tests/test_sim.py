@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goflock_jax import metrics, sim
+from goflock_jax import comm, metrics, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import make_config, make_params, with_settings
 from goflock_jax.physics import make_physics
@@ -105,6 +105,42 @@ def test_finished_scenarios_are_frozen():
     m = metrics.run_metrics(CFG, traj, w.starts, w.goal)
     assert bool(m.arrived) and bool(m.success)
     assert float(m.time_to_goal) == pytest.approx(n * CFG.dt, rel=1e-5)
+
+
+def test_records_in_blocks_equal_period_by_period_records():
+    """`rollout` writes its records a block of periods at a time: a flight that ends inside a
+    block, with a period count that is not a multiple of the block, has every period in its
+    slot (against `_period` stepped one period at a time here) and the frozen final state,
+    inactive, after its end."""
+    cfg = comm.resolve(with_settings(CFG, t_max=5.2), NOISY)  # 26 periods, blocks of 6
+    n_periods = sim._n_periods(cfg)
+    assert n_periods % sim._record_block(n_periods) != 0
+    w = world_lib.make_world(
+        bounds=BOUNDS, starts=[[17.0, -1.0, 3.0], [17.0, 1.0, 3.0], [18.0, 0.0, 3.0]],
+        goal=[21.0, 0.0, 3.0], capacity=(2, 1, 1),
+    )  # fmt: skip
+    params, key = make_params(), jax.random.PRNGKey(4)
+    traj = jax.jit(sim.rollout, static_argnums=1)(params, cfg, w, key, physics=NOISY)
+    step = jax.jit(
+        lambda c, k: sim._period(params, cfg, w, key, k, c, may_be_done=False, physics=NOISY)
+    )
+    carry = jax.jit(lambda: sim._initial_carry(params, cfg, w, key, None, NOISY))()
+    pos, active = [], []
+    for k in range(n_periods):
+        if bool(carry.done):
+            break
+        carry, rec = step(carry, k)
+        pos.append(np.asarray(rec.pos))
+        active.append(np.asarray(rec.active))
+    ran = len(pos) * cfg.perception_period
+    assert 0 < len(pos) < n_periods and len(pos) % sim._record_block(n_periods) != 0
+    np.testing.assert_allclose(np.asarray(traj.pos[:ran]), np.concatenate(pos), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(traj.active[:ran]), np.concatenate(active))
+    assert not np.asarray(traj.active[ran:]).any()
+    np.testing.assert_array_equal(
+        np.asarray(traj.pos[ran:]),
+        np.broadcast_to(np.asarray(traj.pos[ran - 1]), traj.pos[ran:].shape),
+    )
 
 
 def test_scan_form_equals_while_form():
