@@ -26,7 +26,9 @@ Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch si
 * a study through the CLI, ``goflock run --scenario pillars --runs R --chunk 256`` at its own
   defaults (t_max 90 s, flights ending at arrival): drone-s per wall-s after the first chunk
   (the chunks' own times in summary.json, host work included; drone-s from runs.csv's
-  durations of the runs after the first chunk);
+  durations of the runs after the first chunk), and the group occupancy (a vmapped group of
+  ``sim.CPU_KNOWN_GROUP`` scenarios flies until its last one ends: mean flight over the mean
+  of the groups' longest);
 * peak resident memory (``ru_maxrss``), the CPU model and the load average before and after.
 """
 
