@@ -1,48 +1,76 @@
-"""Does a batch equal its scenarios run one at a time? Known-map pillar flights, per loop form.
+"""Does a batch equal its scenarios run one at a time? Known-map flights, per loop form.
 
-    python bench/batch_identity.py [--batch 32] [--t-max 12]
+    python bench/batch_identity.py [--batch 32] [--t-max 12] [--scenario pillars] [--noisy]
+                                   [--xla-default]
 
-Runs ``sim.batch_rollout`` of BATCH pillar scenarios (seeds 0..BATCH-1, key 7) under each
+Runs ``sim.batch_rollout`` of BATCH scenarios (seeds 0..BATCH-1, key 7) under each
 ``Config.scenario_loop`` form (vmap, groups), then each scenario alone with ``sim.rollout``, and
-prints per form how many scenarios differ from their single run and by how much (largest
-|Δpos| in m and |Δmin_interagent|). A difference is XLA's CPU code rounding the same
-arithmetic differently at another batch width (vectorised FMA contraction and reduction
-order); the project's standard is that there is none.
+prints per form how many scenarios differ from their single run in any field of the
+Trajectory, and by how much (largest |Δpos| in m and |Δmin_interagent|). ``--noisy``: pose and
+velocity noise (std 0.2 m, 0.1 m/s).
+
+The process asks for XLA's flags as the ``goflock`` command does (`goflock_jax.use_all_cores`,
+which sets `goflock_jax.BATCH_IDENTITY_FLAGS`); every scenario then equals its single run. With
+``--xla-default`` (XLA's own code generation) they differ by ulps that grow over the flight:
+the LLVM loop vectorizer reads f32[..., 3] rows as interleaved groups at batch widths of 4 and
+more (the shuffles keep a product from fusing into an FMA, as the narrower scalar code does),
+and large fusions (the batch's pairwise distances at width 32) go to the YNNPACK library. On
+main before the flags (32 pillar scenarios, 12 s): all 32 differed under vmap and 25 under
+groups, by up to 6e-5 m in position (docs/known.md, "Batch identity").
 """
 
 import argparse
 
-import jax
-import numpy as np
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("--batch", type=int, default=32)
+ap.add_argument("--t-max", type=float, default=12.0)
+ap.add_argument("--scenario", default="pillars")
+ap.add_argument("--noisy", action="store_true", help="pose and velocity noise")
+ap.add_argument("--xla-default", action="store_true", help="without BATCH_IDENTITY_FLAGS")
+ARGS = ap.parse_args() if __name__ == "__main__" else None
 
-from goflock_jax import scenarios, sim
-from goflock_jax.params import make_config, make_params, with_settings
+import goflock_jax  # noqa: E402
+
+if ARGS is not None and not ARGS.xla_default:
+    goflock_jax.use_all_cores()  # before JAX runs anything
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from goflock_jax import scenarios, sim  # noqa: E402
+from goflock_jax.params import make_config, make_params, with_settings  # noqa: E402
+from goflock_jax.physics import default_physics, make_physics  # noqa: E402
+
+leaves = jax.tree_util.tree_leaves
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--t-max", type=float, default=12.0)
-    args = ap.parse_args()
+def main(args) -> int:
     cfg = make_config(
-        {"t_max": args.t_max, "planner.grid_shape": scenarios.SCENARIO_GRID["pillars"]}
+        {"t_max": args.t_max, "planner.grid_shape": scenarios.SCENARIO_GRID[args.scenario]}
     )
-    worlds = scenarios.scenario_batch("pillars", list(range(args.batch)))
+    physics = make_physics(pos_noise_std=0.2, vel_noise_std=0.1) if args.noisy else None
+    physics = default_physics() if physics is None else physics
+    worlds = scenarios.scenario_batch(args.scenario, list(range(args.batch)))
     keys = jax.random.split(jax.random.PRNGKey(7), args.batch)
     alone = jax.jit(sim.rollout, static_argnums=1)
     singles = [
-        alone(make_params(), cfg, jax.tree_util.tree_map(lambda x, i=i: x[i], worlds), keys[i])
+        alone(make_params(), cfg, jax.tree_util.tree_map(lambda x, i=i: x[i], worlds), keys[i],
+              physics=physics)
         for i in range(args.batch)
-    ]
+    ]  # fmt: skip
+    print(f"{args.scenario}, batch {args.batch}, {args.t_max} s, noisy {args.noisy}, "
+          f"XLA flags {'default' if args.xla_default else 'BATCH_IDENTITY_FLAGS'}")  # fmt: skip
     for loop in ("vmap", "groups"):
         batch = sim.batch_rollout(
-            make_params(), with_settings(cfg, scenario_loop=loop), worlds, keys
+            make_params(), with_settings(cfg, scenario_loop=loop), worlds, keys, physics=physics
         )
         differ = []
         for i, one in enumerate(singles):
             d_pos = np.abs(np.asarray(one.pos) - np.asarray(batch.pos[i])).max()
             d_min = np.abs(np.asarray(one.min_interagent) - np.asarray(batch.min_interagent[i]))
-            if d_pos > 0 or d_min.max() > 0:
+            pairs = zip(leaves(one), leaves(batch), strict=True)
+            same = all(np.array_equal(np.asarray(a), np.asarray(b[i])) for a, b in pairs)
+            if not same:
                 differ.append((i, float(d_pos), float(d_min.max())))
         worst = max((d for _, d, _ in differ), default=0.0)
         print(f"{loop}: {len(differ)} of {args.batch} scenarios differ from their single run; "
@@ -51,4 +79,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(ARGS))

@@ -3,7 +3,9 @@
 Importing the package changes nothing in the process. Studies shard their scenario batches
 over the local devices; on a CPU, XLA shows one device unless asked for more: the ``goflock``
 command asks for one per core, and a library user calls :func:`use_all_cores` before JAX runs
-anything (or sets ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` themselves).
+anything (or sets ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` themselves). The same
+call sets `BATCH_IDENTITY_FLAGS`, without which a batch does not equal its scenarios run one at
+a time on a CPU (docs/known.md, "Batch identity").
 """
 
 import os
@@ -17,19 +19,34 @@ except metadata.PackageNotFoundError:  # a source tree that was never installed
 
 _DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 
+# XLA's CPU code rounds the same arithmetic differently at another batch width, in two places
+# (docs/known.md, "Batch identity"): LLVM's loop vectorizer reads f32[..., 3] rows as
+# interleaved groups, whose shuffles keep a product from fusing with the add after it, where
+# the scalar code of a narrower batch fuses the two into one FMA (norms and dot products over
+# the 3 components); and fusions above a size go to the YNNPACK library, whose kernels round
+# their own way. These flags turn both off, so that a batch equals its scenarios run one at a
+# time, bit for bit.
+BATCH_IDENTITY_FLAGS = (
+    "--xla_backend_extra_options=-enable-interleaved-mem-accesses=false",
+    "--xla_cpu_experimental_ynn_fusion_type=",
+)
+
 
 def use_all_cores(count: int | None = None) -> int | None:
-    """Ask XLA for ``count`` CPU host devices (default: one per core this process may use).
+    """Ask XLA for ``count`` CPU host devices (default: one per core this process may use) and
+    for the code generation of `BATCH_IDENTITY_FLAGS`.
 
-    XLA reads the flag when JAX first initialises its backends, so call this before any JAX
-    computation. It leaves a device count already in ``XLA_FLAGS`` alone, and does nothing
-    (with a warning) once the backends exist. Returns the count now requested, or None when
-    nothing was set.
+    XLA reads its flags when JAX first initialises its backends, so call this before any JAX
+    computation. It leaves a device count (or one of those flags) already in ``XLA_FLAGS``
+    alone, and does nothing (with a warning) once the backends exist. Returns the count now
+    requested, or None when no count was set.
     """
     if count is not None and not (isinstance(count, int) and count >= 1):
         raise ValueError(f"use_all_cores: count = {count!r} must be an integer in [1, inf)")
     flags = os.environ.get("XLA_FLAGS", "")
-    if _DEVICE_COUNT_FLAG[2:] in flags:
+    wanted = [f for f in BATCH_IDENTITY_FLAGS if f.split("=")[0] not in flags]
+    has_count = _DEVICE_COUNT_FLAG[2:] in flags
+    if has_count and not wanted:
         return None
     from jax._src import xla_bridge
 
@@ -40,8 +57,12 @@ def use_all_cores(count: int | None = None) -> int | None:
             stacklevel=2,
         )
         return None
-    if count is None:
-        affinity = getattr(os, "sched_getaffinity", None)
-        count = len(affinity(0)) if affinity else os.cpu_count() or 1
-    os.environ["XLA_FLAGS"] = f"{flags} {_DEVICE_COUNT_FLAG}={count}".strip()
+    if has_count:
+        count = None
+    else:
+        if count is None:
+            affinity = getattr(os, "sched_getaffinity", None)
+            count = len(affinity(0)) if affinity else os.cpu_count() or 1
+        wanted.append(f"{_DEVICE_COUNT_FLAG}={count}")
+    os.environ["XLA_FLAGS"] = " ".join([flags, *wanted]).strip()
     return count
