@@ -1,0 +1,60 @@
+"""A batch equals its scenarios run one at a time, bit for bit, on realistic flights: pillar
+scenarios with 9 drones and pose and velocity noise, under each loop form over scenarios.
+
+The reference is each scenario's own ``jax.jit(sim.rollout)``. XLA's default CPU code fails
+this from a batch width of 4 (docs/known.md, "Batch identity"); conftest's
+``goflock_jax.use_all_cores`` sets ``goflock_jax.BATCH_IDENTITY_FLAGS``, as the ``goflock``
+command does.
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from goflock_jax import scenarios, sim
+from goflock_jax import world as world_lib
+from goflock_jax.params import make_config, make_params, with_settings
+from goflock_jax.physics import make_physics
+
+# 36 scenarios: "vmap" is one batch of 36, "groups" two groups of sim.CPU_KNOWN_GROUP = 16
+# (lax.map) and the remaining 4 (one vmap); the batch's pairwise distances at width 36 go to
+# YNNPACK without the flags, the law's norms to interleaved vector code from width 4.
+BATCH = 36
+CFG = make_config({"t_max": 3.0, "planner.grid_shape": scenarios.SCENARIO_GRID["pillars"]})
+NOISY = make_physics(pos_noise_std=0.2, vel_noise_std=0.1)
+
+
+@pytest.fixture(scope="module")
+def flights():
+    """(worlds, keys, each scenario's Trajectory alone)."""
+    # Fitted as batch_rollout fits them, so that a scenario alone flies the same padded world:
+    # with the generator's capacities (64 boxes and cylinders, not the batch's 24 and 32) a
+    # segment query rounds w3 differently in its last bit (docs/known.md, "Batch identity").
+    worlds = world_lib.fit_capacity(
+        scenarios.scenario_batch("pillars", list(range(BATCH))), drop_unused=True
+    )
+    keys = jax.random.split(jax.random.PRNGKey(7), BATCH)
+    alone = jax.jit(sim.rollout, static_argnums=1)
+    singles = [
+        alone(make_params(), CFG, world_lib.world_at(worlds, i), keys[i], physics=NOISY)
+        for i in range(BATCH)
+    ]
+    return worlds, keys, singles
+
+
+@pytest.mark.slow  # three compiles of the pillar pipeline (~15 s each on a quiet core)
+@pytest.mark.parametrize("loop", ["vmap", "groups"])
+def test_batch_equals_its_scenarios_alone_bitwise(flights, loop):
+    worlds, keys, singles = flights
+    cfg = with_settings(CFG, scenario_loop=loop)
+    batch = sim.batch_rollout(make_params(), cfg, worlds, keys, physics=NOISY)
+    assert np.asarray(batch.active)[:, 0].all()  # every flight ran
+    names = [f.name for f in dataclasses.fields(batch)]
+    for i, one in enumerate(singles):
+        for name in names:
+            np.testing.assert_array_equal(
+                np.asarray(getattr(batch, name)[i]), np.asarray(getattr(one, name)),
+                err_msg=f"scenario {i}, {name}, loop {loop}",
+            )  # fmt: skip
