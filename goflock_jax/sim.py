@@ -383,9 +383,9 @@ def scenario_loop(cfg: Config) -> str:
 def over_scenarios(cfg: Config, fn, *xs):
     """``fn`` applied to every row of the stacked arguments ``xs`` (leading axis B), as
     ``scenario_loop(cfg)`` says: one ``vmap``, a ``lax.map`` (scenarios one after another) or
-    a ``lax.map`` over vmapped groups. Each scenario's trajectory is the same either way (a
-    recorded minimum inter-agent distance may differ in its last bit: XLA vectorises the
-    pairwise norms differently at another batch width; tested)."""
+    a ``lax.map`` over vmapped groups. Each scenario's trajectory is the same either way, bit
+    for bit, under `goflock_jax.BATCH_IDENTITY_FLAGS` (without them XLA's CPU code rounds the
+    norms differently at another batch width: docs/known.md, "Batch identity"; tested)."""
     loop = scenario_loop(cfg)
     n = jax.tree_util.tree_leaves(xs)[0].shape[0]
     if loop == "map":

@@ -8,11 +8,13 @@ command does.
 """
 
 import dataclasses
+import os
 
 import jax
 import numpy as np
 import pytest
 
+import goflock_jax
 from goflock_jax import scenarios, sim
 from goflock_jax import world as world_lib
 from goflock_jax.params import make_config, make_params, with_settings
@@ -57,3 +59,9 @@ def test_batch_equals_its_scenarios_alone_bitwise(flights, loop):
                 np.asarray(getattr(batch, name)[i]), np.asarray(getattr(one, name)),
                 err_msg=f"scenario {i}, {name}, loop {loop}",
             )  # fmt: skip
+
+
+def test_this_process_runs_with_the_flags():
+    """conftest's use_all_cores set every flag before JAX started (the test above relies on it)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    assert all(f in flags for f in goflock_jax.BATCH_IDENTITY_FLAGS), flags
