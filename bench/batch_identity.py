@@ -4,9 +4,11 @@
                                    [--xla-default]
 
 Runs ``sim.batch_rollout`` of BATCH scenarios (seeds 0..BATCH-1, key 7) under each
-``Config.scenario_loop`` form (vmap, groups), then each scenario alone with ``sim.rollout``, and
-prints per form how many scenarios differ from their single run in any field of the
-Trajectory, and by how much (largest |Δpos| in m and |Δmin_interagent|). ``--noisy``: pose and
+``Config.scenario_loop`` form (vmap, groups), then each scenario alone with ``sim.rollout``, on
+the generator's world and on the world trimmed to the batch's slots in use as
+``batch_rollout`` trims it (`world.fit_capacity`), and prints per form and reference how many
+scenarios differ from their single run in any field of the Trajectory, and by how much
+(largest |Δpos| in m and |Δmin_interagent|). ``--noisy``: pose and
 velocity noise (std 0.2 m, 0.1 m/s).
 
 The process asks for XLA's flags as the ``goflock`` command does (`goflock_jax.use_all_cores`,
@@ -38,6 +40,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from goflock_jax import scenarios, sim  # noqa: E402
+from goflock_jax import world as world_lib  # noqa: E402
 from goflock_jax.params import make_config, make_params, with_settings  # noqa: E402
 from goflock_jax.physics import default_physics, make_physics  # noqa: E402
 
@@ -53,28 +56,37 @@ def main(args) -> int:
     worlds = scenarios.scenario_batch(args.scenario, list(range(args.batch)))
     keys = jax.random.split(jax.random.PRNGKey(7), args.batch)
     alone = jax.jit(sim.rollout, static_argnums=1)
-    singles = [
-        alone(make_params(), cfg, jax.tree_util.tree_map(lambda x, i=i: x[i], worlds), keys[i],
-              physics=physics)
-        for i in range(args.batch)
-    ]  # fmt: skip
+
+    def singles_of(ws):
+        return [
+            alone(make_params(), cfg, world_lib.world_at(ws, i), keys[i], physics=physics)
+            for i in range(args.batch)
+        ]
+
+    references = {  # each scenario alone on the generator's capacities, and trimmed as a batch
+        "generator's capacities": singles_of(worlds),
+        "trimmed": singles_of(world_lib.fit_capacity(worlds)),
+    }
     print(f"{args.scenario}, batch {args.batch}, {args.t_max} s, noisy {args.noisy}, "
           f"XLA flags {'default' if args.xla_default else 'BATCH_IDENTITY_FLAGS'}")  # fmt: skip
     for loop in ("vmap", "groups"):
         batch = sim.batch_rollout(
             make_params(), with_settings(cfg, scenario_loop=loop), worlds, keys, physics=physics
         )
-        differ = []
-        for i, one in enumerate(singles):
-            d_pos = np.abs(np.asarray(one.pos) - np.asarray(batch.pos[i])).max()
-            d_min = np.abs(np.asarray(one.min_interagent) - np.asarray(batch.min_interagent[i]))
-            pairs = zip(leaves(one), leaves(batch), strict=True)
-            same = all(np.array_equal(np.asarray(a), np.asarray(b[i])) for a, b in pairs)
-            if not same:
-                differ.append((i, float(d_pos), float(d_min.max())))
-        worst = max((d for _, d, _ in differ), default=0.0)
-        print(f"{loop}: {len(differ)} of {args.batch} scenarios differ from their single run; "
-              f"largest |Δpos| {worst:.3g} m; first: {differ[:4]}", flush=True)  # fmt: skip
+        for name, singles in references.items():
+            differ = []
+            for i, one in enumerate(singles):
+                d_pos = np.abs(np.asarray(one.pos) - np.asarray(batch.pos[i])).max()
+                d_min = np.abs(np.asarray(one.min_interagent) - np.asarray(batch.min_interagent[i]))
+                pairs = zip(leaves(one), leaves(batch), strict=True)
+                if not all(np.array_equal(np.asarray(a), np.asarray(b[i])) for a, b in pairs):
+                    differ.append((i, float(d_pos), float(d_min.max())))
+            worst = max((d for _, d, _ in differ), default=0.0)
+            print(
+                f"{loop}: {len(differ)} of {args.batch} scenarios differ from their single run "
+                f"({name}); largest |Δpos| {worst:.3g} m; first: {differ[:4]}",
+                flush=True,
+            )
     return 0
 
 
