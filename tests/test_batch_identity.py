@@ -2,7 +2,8 @@
 scenarios with 9 drones and pose and velocity noise, under each loop form over scenarios.
 
 The reference is each scenario's own ``jax.jit(sim.rollout)``. XLA's default CPU code fails
-this from a batch width of 4 (docs/known.md, "Batch identity"); conftest's
+this from a batch width of 4 once the drones near the pillars (every one of the 36 flights
+differs by 6 s; none by 3 s: docs/known.md, "Batch identity"); conftest's
 ``goflock_jax.use_all_cores`` sets ``goflock_jax.BATCH_IDENTITY_FLAGS``, as the ``goflock``
 command does.
 """
@@ -21,10 +22,9 @@ from goflock_jax.params import make_config, make_params, with_settings
 from goflock_jax.physics import make_physics
 
 # 36 scenarios: "vmap" is one batch of 36, "groups" two groups of sim.CPU_KNOWN_GROUP = 16
-# (lax.map) and the remaining 4 (one vmap); the batch's pairwise distances at width 36 go to
-# YNNPACK without the flags, the law's norms to interleaved vector code from width 4.
+# (lax.map) and the remaining 4 (one vmap).
 BATCH = 36
-CFG = make_config({"t_max": 3.0, "planner.grid_shape": scenarios.SCENARIO_GRID["pillars"]})
+CFG = make_config({"t_max": 6.0, "planner.grid_shape": scenarios.SCENARIO_GRID["pillars"]})
 NOISY = make_physics(pos_noise_std=0.2, vel_noise_std=0.1)
 
 
