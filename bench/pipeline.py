@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import resource
 import sys
 import time
@@ -59,10 +58,10 @@ def _parse():
 
 
 ARGS = _parse() if __name__ == "__main__" else None
-if ARGS is not None and ARGS.devices > 1:
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
-    )
+if ARGS is not None:  # the goflock command's XLA flags: the device count, batch identity
+    import goflock_jax
+
+    goflock_jax.use_all_cores(ARGS.devices)
 
 
 import jax  # noqa: E402

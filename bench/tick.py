@@ -36,10 +36,10 @@ def _parse():
 
 
 ARGS = _parse() if __name__ == "__main__" else None
-if ARGS is not None and ARGS.devices > 1:
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
-    )
+if ARGS is not None:  # the goflock command's XLA flags: the device count, batch identity
+    import goflock_jax
+
+    goflock_jax.use_all_cores(ARGS.devices)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
@@ -144,6 +144,7 @@ def main():
     a = ARGS
     out = {
         "cpu": known.cpu_model(), "cores": os.cpu_count(), "load_before": os.getloadavg(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": a.devices,
         "n_agents": known.N_AGENTS,
     }  # fmt: skip
