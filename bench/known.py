@@ -2,7 +2,8 @@
 perception tick, APF + point mass) against its floor.
 
     python bench/known.py [--batches 1,64,256] [--scenarios pillars,wall] [--t-max 20]
-                          [--devices 2] [--no-reference] [--json FILE]
+                          [--devices 2] [--no-reference] [--study-runs 768] [--only-study]
+                          [--xla-default] [--json FILE]
 
 Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch size:
 
@@ -55,12 +56,16 @@ def _parse():
     ap.add_argument("--study-runs", type=int, default=768,
                     help="runs of the CLI study (chunks of 256; 0: skip it)")  # fmt: skip
     ap.add_argument("--only-study", action="store_true", help="measure the CLI study alone")
+    ap.add_argument("--xla-default", action="store_true",
+                    help="without BATCH_IDENTITY_FLAGS (XLA's default CPU code)")  # fmt: skip
     ap.add_argument("--json", default=None, metavar="FILE")
     return ap.parse_args()
 
 
 ARGS = _parse() if __name__ == "__main__" else None
-if ARGS is not None:  # the goflock command's XLA flags: the device count, batch identity
+if ARGS is not None and ARGS.xla_default:  # the device count only: XLA's default code
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+elif ARGS is not None:  # the goflock command's XLA flags: the device count, batch identity
     import goflock_jax
 
     goflock_jax.use_all_cores(ARGS.devices)
