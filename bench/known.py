@@ -63,8 +63,10 @@ def _parse():
 
 
 ARGS = _parse() if __name__ == "__main__" else None
-if ARGS is not None and ARGS.xla_default:  # the device count only: XLA's default code
-    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+if ARGS is not None and ARGS.xla_default:  # the device count (and XLA_FLAGS' own flags) only
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
+    )
 elif ARGS is not None:  # the goflock command's XLA flags: the device count, batch identity
     import goflock_jax
 
