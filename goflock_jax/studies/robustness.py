@@ -155,7 +155,9 @@ def collect(results, sweep_path: Path) -> dict:
                 "world": world, "factor": factor, "agents": study["n_agents"],
                 "perception": cfg["perception"], "collision_response": cfg["collision_response"],
                 "t_max": cfg["t_max"], "phi_max": study["params"]["phi_max"],
-                "physics": study["physics"], "randomize": study.get("randomize", {}),
+                # fields added since an older folder flew are at their defaults there
+                "physics": {**physics_to_dict(default_physics()), **study["physics"]},
+                "randomize": study.get("randomize", {}),
             }  # fmt: skip
             # the same cell from another folder is the same row, unless it flew other settings
             label = next(
