@@ -99,13 +99,13 @@ def _record(folder: Path) -> dict:
             "wall_s": rec.get("wall_s_total"), "machine": rec.get("machine", {})}  # fmt: skip
 
 
-def _comparable(study: dict) -> dict:
+def _comparable(normalised: dict) -> dict:
     """What two folders' study.json must share for a point present in both to merge: all but
     the controllers, the run count (run r is the same flight at any count) and the varied
-    values (run r at a value is the same flight whatever the cell's other values). Read as
-    --resume reads it (older files normalised, the kernels left out: they give the same
-    numbers)."""
-    same = _resumable(study)
+    values (run r at a value is the same flight whatever the cell's other values). From a
+    study.json read as --resume reads it (``experiment._resumable``: older files normalised,
+    the kernels left out: they give the same numbers)."""
+    same = dict(normalised)
     del same["controllers"], same["vary"]
     same["config"] = {k: v for k, v in same["config"].items() if k != "controller"}
     return same
@@ -151,12 +151,12 @@ def collect(results, sweep_path: Path) -> dict:
             factor = factor_label(field, study["physics"])
             world = study["scenario"] or ",".join(Path(f).name for f in study["world_files"])
             cfg = study["config"]
+            normalised = _resumable(study)
             settings = {
                 "world": world, "factor": factor, "agents": study["n_agents"],
                 "perception": cfg["perception"], "collision_response": cfg["collision_response"],
                 "t_max": cfg["t_max"], "phi_max": study["params"]["phi_max"],
-                # fields added since an older folder flew are at their defaults there
-                "physics": {**physics_to_dict(default_physics()), **study["physics"]},
+                "physics": normalised["physics"],  # an older folder's, defaults filled in
                 "randomize": study.get("randomize", {}),
             }  # fmt: skip
             # the same cell from another folder is the same row, unless it flew other settings
@@ -170,7 +170,7 @@ def collect(results, sweep_path: Path) -> dict:
             known = data["factors"].setdefault(factor, [])
             data["factors"][factor] = sorted(set(known) | set(values))
             cols = read_runs(folder / "runs.csv")
-            same = _comparable(study)
+            same = _comparable(normalised)
             for controller in study["controllers"]:
                 for value in values:
                     point = point_key(world, factor, controller, value)
