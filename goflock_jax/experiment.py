@@ -289,12 +289,12 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
     if resume and study_json.exists():
         # Run r is the same whatever the total, so a resumed study may ask for more runs.
         previous = json.loads(study_json.read_text())
-        if _resumable(previous) != _resumable(json.loads(json.dumps(description))):
+        if resume_key(previous) != resume_key(json.loads(json.dumps(description))):
             raise ValueError(f"--resume: {study_json} describes a different study; use a new --out")
     elif runs_csv.exists() and not resume:
         runs_csv.unlink()
     if process == 0:
-        _write_atomic(study_json, json.dumps(description, indent=2) + "\n")
+        write_atomic(study_json, json.dumps(description, indent=2) + "\n")
     if resume:
         repair_runs(runs_csv, study.fields)
     existing = read_runs(runs_csv) if resume else {}
@@ -354,11 +354,11 @@ def run_study(study: Study, out_dir: str | Path, resume: bool = False, progress=
             for c, t in timing.items()
         }
         summary["devices"] = n_devices
-        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def _resumable(description: dict) -> dict:
+def resume_key(description: dict) -> dict:
     """What a resumed study must share with the first: everything but the number of runs
     (run r is the same whatever the total) and the kernels (native and xla give the same
     numbers bit for bit)."""
@@ -415,13 +415,13 @@ def repair_runs(path: Path, fields=tuple(RUN_FIELDS)) -> None:
         return
     data = path.read_bytes()
     if data and not data.endswith(b"\n"):
-        _write_atomic(path, data[: data.rfind(b"\n") + 1])
+        write_atomic(path, data[: data.rfind(b"\n") + 1])
     header = path.read_text().split("\n", 1)[0].strip()
     if header and header.split(",") != list(fields):
         raise ValueError(f"--resume: {path} has the header {header!r}, not {list(fields)}")
 
 
-def _write_atomic(path: Path, data: str | bytes) -> None:
+def write_atomic(path: Path, data: str | bytes) -> None:
     """Write a file whole or not at all (a temporary file renamed over it)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_bytes(data.encode() if isinstance(data, str) else data)
@@ -437,7 +437,7 @@ def _write_csv(path: Path, cols: dict, fields=tuple(RUN_FIELDS)) -> None:
         writer.writerow(
             [_csv_text(cols[k][i]) if k in RUN_FIELDS else value_text(cols[k][i]) for k in fields]
         )
-    _write_atomic(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 def _csv_text(value) -> str:
@@ -530,8 +530,8 @@ def _save_figure_runs(out: Path, figure_runs: dict) -> None:
         worlds[tag] = t["world"]
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    _write_atomic(out / "figure_runs.npz", buf.getvalue())  # first: every listed run is in it
-    _write_atomic(out / "figure_worlds.json", json.dumps(worlds))
+    write_atomic(out / "figure_runs.npz", buf.getvalue())  # first: every listed run is in it
+    write_atomic(out / "figure_worlds.json", json.dumps(worlds))
 
 
 def _load_figure_runs(out: Path) -> dict:
@@ -562,7 +562,7 @@ def write_outputs(study: Study, out: Path, cols: dict, figure_runs: dict) -> dic
             )
             key = summary_key(controller, point)
             summary[key] = metrics.summarise(_select(cols, mask) if cols else {})
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if figure_runs:
         from goflock_jax import plots
 

@@ -178,16 +178,16 @@ def test_resume_accepts_an_older_flat_study_json():
     description = {"runs": 4, "seed": 0, "config": dataclasses.asdict(FLAT_AS_GROUPS)}
     new = json.loads(json.dumps(description))
     old = {"runs": 2, "seed": 0, "config": FLAT}
-    assert experiment._resumable(old) == experiment._resumable(new)
+    assert experiment.resume_key(old) == experiment.resume_key(new)
     changed = {**old, "config": {**FLAT, "path_steps": 25}}
-    assert experiment._resumable(changed) != experiment._resumable(new)
+    assert experiment.resume_key(changed) != experiment.resume_key(new)
     other_kernels = {**old, "config": {**FLAT, "kernels": "native"}}
-    assert experiment._resumable(other_kernels) == experiment._resumable(new)
+    assert experiment.resume_key(other_kernels) == experiment.resume_key(new)
     # older still: the physical model inside the flat config
     physics = {"drone_radius": 0.15, "max_accel": 6.0}
     with_physics = {**new, "physics": physics}
     older = {**old, "config": {**FLAT, **physics}}
-    assert experiment._resumable(older) == experiment._resumable(with_physics)
-    assert experiment._resumable({**older, "config": {**FLAT, "drone_radius": 0.2}}) != (
-        experiment._resumable(with_physics)
+    assert experiment.resume_key(older) == experiment.resume_key(with_physics)
+    assert experiment.resume_key({**older, "config": {**FLAT, "drone_radius": 0.2}}) != (
+        experiment.resume_key(with_physics)
     )

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from goflock_jax import metrics
-from goflock_jax.experiment import _resumable, read_runs
+from goflock_jax.experiment import read_runs, resume_key
 from goflock_jax.physics import PHYSICS_UNITS, default_physics, physics_to_dict
 from goflock_jax.studies.report import LABEL, wilson
 from goflock_jax.studies.sweep import _merge, cell_specs
@@ -103,7 +103,7 @@ def _comparable(normalised: dict) -> dict:
     """What two folders' study.json must share for a point present in both to merge: all but
     the controllers, the run count (run r is the same flight at any count) and the varied
     values (run r at a value is the same flight whatever the cell's other values). From a
-    study.json read as --resume reads it (``experiment._resumable``: older files normalised,
+    study.json read as --resume reads it (``experiment.resume_key``: older files normalised,
     the kernels left out: they give the same numbers)."""
     same = dict(normalised)
     del same["controllers"], same["vary"]
@@ -151,7 +151,7 @@ def collect(results, sweep_path: Path) -> dict:
             factor = factor_label(field, study["physics"])
             world = study["scenario"] or ",".join(Path(f).name for f in study["world_files"])
             cfg = study["config"]
-            normalised = _resumable(study)
+            normalised = resume_key(study)
             settings = {
                 "world": world, "factor": factor, "agents": study["n_agents"],
                 "perception": cfg["perception"], "collision_response": cfg["collision_response"],

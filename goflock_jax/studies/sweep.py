@@ -28,7 +28,7 @@ import jax
 from goflock_jax import geometry, scenarios
 from goflock_jax import world as world_lib
 from goflock_jax.checks import check_delta
-from goflock_jax.experiment import Study, _resumable, _write_atomic, format_table, run_study
+from goflock_jax.experiment import Study, format_table, resume_key, run_study, write_atomic
 from goflock_jax.params import (
     CONTROLLERS,
     PlannerConfig,
@@ -336,8 +336,8 @@ def _add_controllers(study: Study, folder: Path) -> None:
     wanted = json.loads(json.dumps(study.describe()))
     added = {**previous, "controllers": wanted["controllers"]}
     more = set(previous.get("controllers", [])) < set(wanted["controllers"])
-    if more and _resumable(added) == _resumable(wanted):
-        _write_atomic(path, json.dumps(added, indent=2) + "\n")
+    if more and resume_key(added) == resume_key(wanted):
+        write_atomic(path, json.dumps(added, indent=2) + "\n")
 
 
 def _write_record(path: Path, sweep: Sweep, command: str, wall: dict) -> None:
