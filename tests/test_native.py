@@ -332,3 +332,25 @@ def test_line_of_sight_sparse_grid_equals_jax():
         )(agents, targets, skip)
         assert np.array_equal(np.asarray(got) == 1, np.asarray(vis))
     assert 0.2 < float(np.mean(vis)) < 0.9  # both answers occur
+    # first_hidden runs the widest form this CPU has: each form the CPU can run on its own
+    ran = []
+    for form in native.LOS_FORMS:
+        for ts in (t, shuffled):
+            got = native.line_of_sight_form(form, free, agents, targets, skip, ts)
+            if got is not None:
+                assert np.array_equal(got, np.asarray(vis)), form
+                ran.append(form)
+    assert "scalar" in ran
+    if native.build_flags()[-1] == "-DGOFLOCK_TARGET_CLONES":  # the vector forms are built
+        flags = _cpu_flags()
+        assert ("avx2" in ran) == ({"avx2", "fma"} <= flags)
+        assert ("avx512" in ran) == ("avx512f" in flags)
+
+
+def _cpu_flags() -> set[str]:
+    """The CPU's feature names ("avx2", "fma", "avx512f", ...) from /proc/cpuinfo."""
+    with open("/proc/cpuinfo") as info:
+        for line in info:
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    return set()

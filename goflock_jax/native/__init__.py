@@ -136,6 +136,7 @@ def _build(compiler: str) -> pathlib.Path:
 
 _LOAD_LOCK = threading.Lock()
 _loaded: bool | None = None  # None until the first _load()
+_library: ctypes.CDLL | None = None  # the loaded library (after a successful _load())
 _why_not = ""  # why the kernels did not load (after a failed _load())
 
 
@@ -151,7 +152,7 @@ def _load() -> bool:
 
 
 def _build_and_register() -> bool:
-    global _why_not
+    global _why_not, _library
     if os.environ.get("GOFLOCK_NATIVE", "1") == "0":
         _why_not = "GOFLOCK_NATIVE=0"
     elif not (compiler := os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")):
@@ -162,6 +163,7 @@ def _build_and_register() -> bool:
             for target, symbol in TARGETS.items():
                 capsule = jax.ffi.pycapsule(getattr(handle, symbol))
                 jax.ffi.register_ffi_target(target, capsule, platform="cpu")
+            _library = handle
             return True
         except Exception as err:  # any build or load failure: fall back, say why
             _why_not = f"kernel unavailable ({err})"
@@ -305,6 +307,37 @@ def first_hidden(free, agent, targets, skip, t, n_test):
         "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method=_SHARED
     )
     return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32))
+
+
+LOS_FORMS = ("scalar", "avx2", "avx512")  # the kernel's line-of-sight forms, by its enum
+
+
+def line_of_sight_form(form: str, free, agents, targets, skip, t) -> np.ndarray | None:
+    """One line-of-sight form of the kernel on its own (tests: `first_hidden` runs the best
+    form the CPU has, so each form is checked where it can run): visible bool[n] of the segments
+    agents[i] -> targets[i] (cell coordinates f32[n,3]) with skip f32[n] and sample fractions
+    t f32[S]; None where this CPU cannot run ``form`` (one of `LOS_FORMS`)."""
+    if form not in LOS_FORMS:
+        raise ValueError(f"line_of_sight_form: form {form!r}; allowed: {list(LOS_FORMS)}")
+    _require()
+    free = np.ascontiguousarray(free, np.uint8)
+    agents, targets = (np.ascontiguousarray(x, np.float32) for x in (agents, targets))
+    skip, t = np.ascontiguousarray(skip, np.float32), np.ascontiguousarray(t, np.float32)
+    if free.ndim != 3 or agents.shape != targets.shape or agents.shape[1:] != (3,):
+        raise ValueError(f"line_of_sight_form: free [X, Y, Z], agents and targets [n, 3], got "
+                         f"{free.shape}, {agents.shape}, {targets.shape}")  # fmt: skip
+    if skip.shape != agents.shape[:1] or t.ndim != 1:
+        raise ValueError(f"line_of_sight_form: skip [n] and t [S], got {skip.shape}, {t.shape}")
+    visible = np.zeros(len(agents), np.uint8)
+    ptr = lambda x: x.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    fn = _library.GoflockLineOfSightForm
+    fn.restype = ctypes.c_int32
+    i64 = ctypes.c_int64
+    status = fn(
+        ctypes.c_int32(LOS_FORMS.index(form)), ptr(free), *map(i64, free.shape), ptr(agents),
+        ptr(targets), ptr(skip), i64(len(agents)), ptr(t), i64(len(t)), ptr(visible),
+    )  # fmt: skip
+    return None if status != 0 else visible.astype(bool)
 
 
 def nearest_voxels(occ, gx, gy, gz):

@@ -548,22 +548,83 @@ __attribute__((target("avx512f"))) bool line_of_sight_x16(const uint8_t* free, c
 }
 #endif
 
-// line_of_sight_x16 where the CPU has AVX-512 and the grid fits its 32-bit indices.
-bool use_x16(const Grid& g) {
 #ifdef GOFLOCK_TARGET_CLONES
-  static const bool avx512 = __builtin_cpu_supports("avx512f");
-  const int64_t n = g.nx * g.ny * g.nz;
-  return avx512 && n >= 4 && n < (int64_t{1} << 31) && g.nx < (1 << 24) && g.ny < (1 << 24) &&
-         g.nz < (1 << 24);
-#else
-  return false;
+// line_of_sight 8 samples at a time (AVX2 + FMA, CPUs without AVX-512): the same steps as
+// line_of_sight_x16, lane masks as all-ones vectors instead of mask registers.
+__attribute__((target("avx2,fma"))) bool line_of_sight_x8(const uint8_t* free, const Grid& g,
+                                                        const float* a, const float* b,
+                                                        float skip, const float* t,
+                                                        int64_t n_samples) {
+  const __m256 av[3] = {_mm256_set1_ps(a[0]), _mm256_set1_ps(a[1]), _mm256_set1_ps(a[2])};
+  const __m256 dv[3] = {_mm256_set1_ps(b[0] - a[0]), _mm256_set1_ps(b[1] - a[1]),
+                        _mm256_set1_ps(b[2] - a[2])};
+  const __m256 dims[3] = {_mm256_set1_ps(static_cast<float>(g.nx)),
+                          _mm256_set1_ps(static_cast<float>(g.ny)),
+                          _mm256_set1_ps(static_cast<float>(g.nz))};
+  const __m256 half = _mm256_set1_ps(0.5f), minus_one = _mm256_set1_ps(-1.0f);
+  const __m256 zero = _mm256_setzero_ps(), skip_v = _mm256_set1_ps(skip);
+  const __m256i ny = _mm256_set1_epi32(static_cast<int32_t>(g.ny));
+  const __m256i nz = _mm256_set1_epi32(static_cast<int32_t>(g.nz));
+  const __m256i last = _mm256_set1_epi32(static_cast<int32_t>(g.nx * g.ny * g.nz - 4));
+  const __m256i byte_mask = _mm256_set1_epi32(0xff), zero_i = _mm256_setzero_si256();
+  const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  for (int64_t s0 = 0; s0 < n_samples; s0 += 8) {
+    const int32_t m = static_cast<int32_t>(std::min<int64_t>(8, n_samples - s0));
+    const __m256i live = _mm256_cmpgt_epi32(_mm256_set1_epi32(m), lane);  // lanes < m
+    const __m256 ts = _mm256_maskload_ps(t + s0, live);
+    __m256 tested = _mm256_and_ps(_mm256_castsi256_ps(live),
+                                  _mm256_cmp_ps(ts, skip_v, _CMP_NLT_UQ));  // !(t < skip)
+    __m256i c[3];
+    for (int k = 0; k < 3; ++k) {
+      __m256 x = _mm256_add_ps(_mm256_fmadd_ps(ts, dv[k], av[k]), half);
+      x = _mm256_floor_ps(x);
+      tested = _mm256_and_ps(tested, _mm256_and_ps(_mm256_cmp_ps(x, zero, _CMP_GE_OQ),
+                                                   _mm256_cmp_ps(x, dims[k], _CMP_LT_OQ)));
+      c[k] = _mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(x, minus_one), dims[k]));
+    }
+    const __m256i flat = _mm256_add_epi32(
+        _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(c[0], ny), c[1]), nz), c[2]);
+    const __m256i at = _mm256_min_epi32(flat, last);
+    const __m256i tested_i = _mm256_castps_si256(tested);
+    const __m256i word = _mm256_mask_i32gather_epi32(
+        zero_i, reinterpret_cast<const int*>(free), at, tested_i, 1);
+    const __m256i shift = _mm256_slli_epi32(_mm256_sub_epi32(flat, at), 3);
+    const __m256i byte = _mm256_and_si256(_mm256_srlv_epi32(word, shift), byte_mask);
+    const __m256i hidden = _mm256_and_si256(_mm256_cmpeq_epi32(byte, zero_i), tested_i);
+    if (!_mm256_testz_si256(hidden, hidden)) return false;
+  }
+  return true;
+}
 #endif
+
+// Which line of sight runs: 16 samples at a time where the CPU has AVX-512, 8 where it has
+// AVX2 and FMA, else one at a time; the vector forms need a grid that fits their 32-bit indices.
+enum LosForm : int32_t { kLosScalar = 0, kLosX8 = 1, kLosX16 = 2 };
+
+bool form_supported(int32_t form, const Grid& g) {
+  if (form == kLosScalar) return true;
+#ifdef GOFLOCK_TARGET_CLONES
+  const int64_t n = g.nx * g.ny * g.nz;
+  const bool fits = n >= 4 && n < (int64_t{1} << 31) && g.nx < (1 << 24) && g.ny < (1 << 24) &&
+                    g.nz < (1 << 24);
+  if (form == kLosX16) return fits && __builtin_cpu_supports("avx512f");
+  if (form == kLosX8)
+    return fits && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#endif
+  return false;
 }
 
-bool los(bool x16, const uint8_t* free, const Grid& g, const float* a, const float* b, float skip,
-         const float* t, int64_t n_samples) {
+int32_t best_form(const Grid& g) {
+  for (int32_t form : {kLosX16, kLosX8})
+    if (form_supported(form, g)) return form;
+  return kLosScalar;
+}
+
+bool los(int32_t form, const uint8_t* free, const Grid& g, const float* a, const float* b,
+         float skip, const float* t, int64_t n_samples) {
 #ifdef GOFLOCK_TARGET_CLONES
-  if (x16) return line_of_sight_x16(free, g, a, b, skip, t, n_samples);
+  if (form == kLosX16) return line_of_sight_x16(free, g, a, b, skip, t, n_samples);
+  if (form == kLosX8) return line_of_sight_x8(free, g, a, b, skip, t, n_samples);
 #endif
   return line_of_sight(free, g, a, b, skip, t, n_samples);
 }
@@ -586,7 +647,7 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
-  const bool x16 = use_x16(g);
+  const int32_t form = best_form(g);
   for (int64_t b = 0; b < out.count; ++b) {
     const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + f_in.index(b, out) * shape.n;
     const float* ag = agent.typed_data() + 3 * a_in.index(b, out);
@@ -596,7 +657,7 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
     const int64_t m = std::min<int64_t>(n_test.typed_data()[n_in.index(b, out)], n_targets);
     int32_t hidden = static_cast<int32_t>(n_targets);
     for (int64_t i = 0; i < m; ++i)
-      if (!los(x16, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
+      if (!los(form, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
         hidden = static_cast<int32_t>(i);
         break;
       }
@@ -654,6 +715,20 @@ ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
   return ffi::Error::Success();
 }
 }  // namespace
+
+// Each line-of-sight form on its own, for the tests (ctypes, outside XLA): visible[i] = 1 or 0
+// for segment agent[i] -> target[i] (cell coordinates [count, 3]) with skip[i], by `form`
+// (0 one sample at a time, 1 AVX2, 2 AVX-512); returns 0, or -1 where this CPU cannot run it.
+extern "C" int32_t GoflockLineOfSightForm(int32_t form, const uint8_t* free, int64_t nx,
+                                          int64_t ny, int64_t nz, const float* agent,
+                                          const float* target, const float* skip, int64_t count,
+                                          const float* t, int64_t n_samples, uint8_t* visible) {
+  const Grid g{nx, ny, nz};
+  if (!form_supported(form, g)) return -1;
+  for (int64_t i = 0; i < count; ++i)
+    visible[i] = los(form, free, g, agent + 3 * i, target + 3 * i, skip[i], t, n_samples);
+  return 0;
+}
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockSweepToFixedPoint, SweepToFixedPoint,
                               ffi::Ffi::Bind()
