@@ -13,14 +13,15 @@ velocity noise (std 0.2 m, 0.1 m/s).
 
 The process asks for XLA's flags as the ``goflock`` command does (`goflock_jax.use_all_cores`,
 which sets `goflock_jax.BATCH_IDENTITY_FLAGS`). With ``--xla-default`` (XLA's own code
-generation) scenarios differ by ulps that grow over the flight: the LLVM loop vectorizer reads
-f32[..., 3] rows as interleaved groups at batch widths of 4 and more (the shuffles keep a
-product from fusing into an FMA, as the narrower scalar code does), and large fusions (the
-batch's pairwise distances at width 32) go to the YNNPACK library. Measured (docs/known.md,
-"Batch identity"): without the flags all 32 pillar scenarios (12 s) differ under vmap and 31
-under groups, by up to 6e-5 m; with them none differ from their single run on the trimmed
-world (also with ``--noisy --t-max 6``), 1 of 32 on the generator's world (a capacity effect,
-open), and on the wall (``--scenario wall --batch 16 --t-max 8``) 1 of 16 (open).
+generation) scenarios differ by ulps that grow over the flight: XLA's LLVM backend fuses a
+product with the add after it into an FMA in some loop layouts and not in others (the loop
+vectorizer reads f32[..., 3] rows as interleaved groups at batch widths of 4 and more, whose
+shuffles keep the product apart), and large fusions (the batch's pairwise distances at width
+32) go to the YNNPACK library. Measured (docs/known.md, "Batch identity"): without the flags
+all 32 pillar scenarios (12 s) differ under vmap and 31 under groups, by up to 6e-5 m; with
+them (x86-64: no FMA in XLA's code, no YNNPACK fusions) none differ, on the generator's and on
+the trimmed world, also with ``--noisy --t-max 6``, and on the wall (``--scenario wall
+--batch 16 --t-max 8``).
 """
 
 import argparse

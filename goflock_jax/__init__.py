@@ -9,6 +9,7 @@ a time on a CPU (docs/known.md, "Batch identity").
 """
 
 import os
+import platform
 import warnings
 from importlib import metadata
 
@@ -19,17 +20,23 @@ except metadata.PackageNotFoundError:  # a source tree that was never installed
 
 _DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 
-# XLA's CPU code rounds the same arithmetic differently at another batch width, in two places
-# (docs/known.md, "Batch identity"): LLVM's loop vectorizer reads f32[..., 3] rows as
-# interleaved groups, whose shuffles keep a product from fusing with the add after it, where
-# the scalar code of a narrower batch fuses the two into one FMA (norms and dot products over
-# the 3 components); and fusions above a size go to the YNNPACK library, whose kernels round
-# their own way. These flags turn both off, so that a batch equals its scenarios run one at a
-# time, bit for bit.
+# XLA's CPU code rounds the same arithmetic differently at another batch width
+# (docs/known.md, "Batch identity"): its LLVM backend may fuse a product with the add after it
+# into one FMA, and whether it does depends on how the loop vectorizer laid the loop out at that
+# width (norms and dot products over f32[..., 3] rows: interleaved loads whose shuffles keep the
+# product from fusing, where the scalar code of a narrower batch fuses it); and fusions above a
+# size go to the YNNPACK library, whose kernels round their own way. On x86-64 the flags take
+# FMA instructions out of XLA's code (its instruction set capped at AVX, which has none: every
+# product is rounded, at every width) and turn YNNPACK's fusions off; elsewhere they turn the
+# interleaved vectorisation off instead (not measured on such a CPU). Either way a batch equals
+# its scenarios run one at a time, bit for bit. The native line of sight follows XLA's choice
+# (`native.xla_fuses_multiply_add`).
+_X86 = platform.machine().lower() in ("x86_64", "amd64")
 BATCH_IDENTITY_FLAGS = (
-    "--xla_backend_extra_options=-enable-interleaved-mem-accesses=false",
+    "--xla_cpu_max_isa=AVX" if _X86
+    else "--xla_backend_extra_options=-enable-interleaved-mem-accesses=false",
     "--xla_cpu_experimental_ynn_fusion_type=",
-)
+)  # fmt: skip
 
 
 def use_all_cores(count: int | None = None) -> int | None:

@@ -32,8 +32,8 @@ NOISY = make_physics(pos_noise_std=0.2, vel_noise_std=0.1)
 def flights():
     """(worlds, keys, each scenario's Trajectory alone)."""
     # Trimmed to the slots in use as batch_rollout trims them, so that a scenario alone flies
-    # the same padded world: with the generator's capacities (64 boxes and cylinders, not the
-    # batch's 24 and 32) a segment query rounds w3 differently in its last bit (docs/known.md,
+    # the same padded world (with the interleaving flag instead of the FMA one, the generator's
+    # capacities rounded a segment query's w3 differently in its last bit: docs/known.md,
     # "Batch identity").
     worlds = world_lib.fit_capacity(scenarios.scenario_batch("pillars", list(range(BATCH))))
     keys = jax.random.split(jax.random.PRNGKey(7), BATCH)

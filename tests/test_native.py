@@ -332,19 +332,44 @@ def test_line_of_sight_sparse_grid_equals_jax():
         )(agents, targets, skip)
         assert np.array_equal(np.asarray(got) == 1, np.asarray(vis))
     assert 0.2 < float(np.mean(vis)) < 0.9  # both answers occur
-    # first_hidden runs the widest form this CPU has: each form the CPU can run on its own
+    # first_hidden runs the widest form this CPU has: each form the CPU can run on its own,
+    # sampling as XLA does (against JAX) and both ways (against NumPy)
     ran = []
     for form in native.LOS_FORMS:
         for ts in (t, shuffled):
             got = native.line_of_sight_form(form, free, agents, targets, skip, ts)
-            if got is not None:
-                assert np.array_equal(got, np.asarray(vis)), form
-                ran.append(form)
+            if got is None:
+                continue
+            assert np.array_equal(got, np.asarray(vis)), form
+            ran.append(form)
+            for fused in (False, True):
+                want = _numpy_line_of_sight(free, agents, targets, skip, ts, fused)
+                got = native.line_of_sight_form(form, free, agents, targets, skip, ts, fused)
+                assert np.array_equal(got, want), (form, fused)
     assert "scalar" in ran
     if native.build_flags()[-1] == "-DGOFLOCK_TARGET_CLONES":  # the vector forms are built
         flags = _cpu_flags()
         assert ("avx2" in ran) == ({"avx2", "fma"} <= flags)
         assert ("avx512" in ran) == ("avx512f" in flags)
+
+
+def _numpy_line_of_sight(free, agents, targets, skip, t, fused: bool) -> np.ndarray:
+    """grid_astar.line_of_sight in NumPy, bool[n]: sample a + t (b - a) as one rounding of the
+    exact value (fused; the float64 product of two float32 is exact) or a float32 product and
+    sum, rounded to the cell floor(p + 0.5); outside the grid and t < skip count as free."""
+    free, t = np.asarray(free), np.asarray(t, np.float32)
+    a, b = np.asarray(agents, np.float32), np.asarray(targets, np.float32)
+    ab = b - a
+    tt = t[None, :, None]
+    if fused:
+        p = (tt.astype(np.float64) * ab[:, None] + a[:, None]).astype(np.float32)
+    else:
+        p = tt * ab[:, None] + a[:, None]  # NumPy rounds the float32 product, then the sum
+    c = np.floor(p + np.float32(0.5)).astype(np.int64)
+    inside = np.all((c >= 0) & (c < np.array(free.shape)), -1)
+    c = np.where(inside[..., None], c, 0)
+    tested = ~(t[None, :] < np.asarray(skip, np.float32)[:, None]) & inside
+    return ~np.any(tested & ~free[c[..., 0], c[..., 1], c[..., 2]], axis=1)
 
 
 def _cpu_flags() -> set[str]:

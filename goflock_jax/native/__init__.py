@@ -306,17 +306,42 @@ def first_hidden(free, agent, targets, skip, t, n_test):
     call = jax.ffi.ffi_call(
         "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method=_SHARED
     )
-    return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32))
+    fused = np.int32(xla_fuses_multiply_add())
+    return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32), fused=fused)
+
+
+_fuses: bool | None = None
+
+
+def xla_fuses_multiply_add() -> bool:
+    """Whether XLA's CPU code computes ``a + t * b`` (float32) as one fused multiply-add in
+    this process: it does where its code may use FMA instructions (the CPU has them and the XLA
+    flags allow them; `goflock_jax.BATCH_IDENTITY_FLAGS` do not on x86-64). The line-of-sight
+    kernel samples its segments the same way, so it equals `grid_astar.line_of_sight`.
+    Measured once, on a value whose product is not a float32: (1 + 2^-12)^2 - 1 is
+    2^-11 + 2^-24 fused and 2^-11 rounded first."""
+    global _fuses
+    if _fuses is None:
+        cpu = jax.devices("cpu")[0]
+        x = np.float32(1 + 2**-12)
+        with jax.ensure_compile_time_eval():
+            args = [jax.device_put(v, cpu) for v in (np.float32(-1), x, x)]
+            got = jax.jit(lambda a, t, b: a + t * b)(*args)
+        _fuses = bool(np.asarray(got) != np.float32(2**-11))
+    return _fuses
 
 
 LOS_FORMS = ("scalar", "avx2", "avx512")  # the kernel's line-of-sight forms, by its enum
 
 
-def line_of_sight_form(form: str, free, agents, targets, skip, t) -> np.ndarray | None:
+def line_of_sight_form(
+    form: str, free, agents, targets, skip, t, fused: bool | None = None
+) -> np.ndarray | None:
     """One line-of-sight form of the kernel on its own (tests: `first_hidden` runs the best
     form the CPU has, so each form is checked where it can run): visible bool[n] of the segments
     agents[i] -> targets[i] (cell coordinates f32[n,3]) with skip f32[n] and sample fractions
-    t f32[S]; None where this CPU cannot run ``form`` (one of `LOS_FORMS`)."""
+    t f32[S], each sample a fused multiply-add or not (``fused``; default: as XLA's code,
+    `xla_fuses_multiply_add`); None where this CPU cannot run ``form`` (one of `LOS_FORMS`)."""
     if form not in LOS_FORMS:
         raise ValueError(f"line_of_sight_form: form {form!r}; allowed: {list(LOS_FORMS)}")
     _require()
@@ -333,8 +358,9 @@ def line_of_sight_form(form: str, free, agents, targets, skip, t) -> np.ndarray 
     fn = _library.GoflockLineOfSightForm
     fn.restype = ctypes.c_int32
     i64 = ctypes.c_int64
+    fused = xla_fuses_multiply_add() if fused is None else bool(fused)
     status = fn(
-        ctypes.c_int32(LOS_FORMS.index(form)), ptr(free), *map(i64, free.shape), ptr(agents),
+        ctypes.c_int32(LOS_FORMS.index(form)), ctypes.c_int32(fused), ptr(free), *map(i64, free.shape), ptr(agents),
         ptr(targets), ptr(skip), i64(len(agents)), ptr(t), i64(len(t)), ptr(visible),
     )  # fmt: skip
     return None if status != 0 else visible.astype(bool)

@@ -482,12 +482,15 @@ ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> 
 
 // ---------------------------------------------------------------------------------------------
 // Line of sight (JAX: grid_astar.line_of_sight / _first_hidden): sample s of a -> b is
-// a + t[s] (b - a), which XLA's CPU code computes as one fused multiply-add (std::fma here),
+// a + t[s] (b - a), which XLA's CPU code computes as one fused multiply-add where its code may
+// use FMA instructions and as a product and a sum otherwise (`fused`, from the caller: see
+// native.xla_fuses_multiply_add),
 // rounded to its nearest cell floor(p + 0.5); cells outside the grid and samples with
 // t < skip count as free.
 
 GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float* a,
-                                 const float* b, float skip, const float* t, int64_t n_samples) {
+                                 const float* b, float skip, const float* t, int64_t n_samples,
+                                 bool fused) {
   const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
   const int64_t dims[3] = {g.nx, g.ny, g.nz};
   for (int64_t s = 0; s < n_samples; ++s) {
@@ -495,7 +498,8 @@ GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float
     int64_t c[3];
     bool inside = true;
     for (int k = 0; k < 3; ++k) {
-      c[k] = static_cast<int64_t>(std::floor(std::fma(t[s], ab[k], a[k]) + 0.5f));
+      const float p = fused ? std::fma(t[s], ab[k], a[k]) : t[s] * ab[k] + a[k];
+      c[k] = static_cast<int64_t>(std::floor(p + 0.5f));
       inside &= c[k] >= 0 && c[k] < dims[k];
     }
     if (inside && !free[(c[0] * g.ny + c[1]) * g.nz + c[2]]) return false;
@@ -504,14 +508,14 @@ GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float
 }
 
 #ifdef GOFLOCK_TARGET_CLONES
-// line_of_sight 16 samples at a time (AVX-512): the same fma, + 0.5 and floor per sample, so the
-// same cells; the floors are clamped to [-1, dim] before the integer conversion (the same cell
+// line_of_sight 16 samples at a time (AVX-512): the same sample, + 0.5 and floor, so the same
+// cells; the floors are clamped to [-1, dim] before the integer conversion (the same cell
 // inside the grid, still outside when outside). The free bytes are gathered as 32-bit words at
 // min(index, n - 4), shifted, so no read passes the end of the grid (needs n >= 4).
 __attribute__((target("avx512f"))) bool line_of_sight_x16(const uint8_t* free, const Grid& g,
                                                          const float* a, const float* b,
                                                          float skip, const float* t,
-                                                         int64_t n_samples) {
+                                                         int64_t n_samples, bool fused) {
   const __m512 av[3] = {_mm512_set1_ps(a[0]), _mm512_set1_ps(a[1]), _mm512_set1_ps(a[2])};
   const __m512 dv[3] = {_mm512_set1_ps(b[0] - a[0]), _mm512_set1_ps(b[1] - a[1]),
                         _mm512_set1_ps(b[2] - a[2])};
@@ -531,7 +535,9 @@ __attribute__((target("avx512f"))) bool line_of_sight_x16(const uint8_t* free, c
     __mmask16 tested = live & _mm512_cmp_ps_mask(ts, skip_v, _CMP_NLT_UQ);  // !(t < skip)
     __m512i c[3];
     for (int k = 0; k < 3; ++k) {
-      __m512 x = _mm512_add_ps(_mm512_fmadd_ps(ts, dv[k], av[k]), half);
+      const __m512 p = fused ? _mm512_fmadd_ps(ts, dv[k], av[k])
+                             : _mm512_add_ps(_mm512_mul_ps(ts, dv[k]), av[k]);
+      __m512 x = _mm512_add_ps(p, half);
       x = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
       tested &= _mm512_cmp_ps_mask(x, zero, _CMP_GE_OQ) & _mm512_cmp_ps_mask(x, dims[k], _CMP_LT_OQ);
       c[k] = _mm512_cvttps_epi32(_mm512_min_ps(_mm512_max_ps(x, minus_one), dims[k]));
@@ -554,7 +560,7 @@ __attribute__((target("avx512f"))) bool line_of_sight_x16(const uint8_t* free, c
 __attribute__((target("avx2,fma"))) bool line_of_sight_x8(const uint8_t* free, const Grid& g,
                                                         const float* a, const float* b,
                                                         float skip, const float* t,
-                                                        int64_t n_samples) {
+                                                        int64_t n_samples, bool fused) {
   const __m256 av[3] = {_mm256_set1_ps(a[0]), _mm256_set1_ps(a[1]), _mm256_set1_ps(a[2])};
   const __m256 dv[3] = {_mm256_set1_ps(b[0] - a[0]), _mm256_set1_ps(b[1] - a[1]),
                         _mm256_set1_ps(b[2] - a[2])};
@@ -576,7 +582,9 @@ __attribute__((target("avx2,fma"))) bool line_of_sight_x8(const uint8_t* free, c
                                   _mm256_cmp_ps(ts, skip_v, _CMP_NLT_UQ));  // !(t < skip)
     __m256i c[3];
     for (int k = 0; k < 3; ++k) {
-      __m256 x = _mm256_add_ps(_mm256_fmadd_ps(ts, dv[k], av[k]), half);
+      const __m256 p = fused ? _mm256_fmadd_ps(ts, dv[k], av[k])
+                             : _mm256_add_ps(_mm256_mul_ps(ts, dv[k]), av[k]);
+      __m256 x = _mm256_add_ps(p, half);
       x = _mm256_floor_ps(x);
       tested = _mm256_and_ps(tested, _mm256_and_ps(_mm256_cmp_ps(x, zero, _CMP_GE_OQ),
                                                    _mm256_cmp_ps(x, dims[k], _CMP_LT_OQ)));
@@ -621,18 +629,18 @@ int32_t best_form(const Grid& g) {
 }
 
 bool los(int32_t form, const uint8_t* free, const Grid& g, const float* a, const float* b,
-         float skip, const float* t, int64_t n_samples) {
+         float skip, const float* t, int64_t n_samples, bool fused) {
 #ifdef GOFLOCK_TARGET_CLONES
-  if (form == kLosX16) return line_of_sight_x16(free, g, a, b, skip, t, n_samples);
-  if (form == kLosX8) return line_of_sight_x8(free, g, a, b, skip, t, n_samples);
+  if (form == kLosX16) return line_of_sight_x16(free, g, a, b, skip, t, n_samples, fused);
+  if (form == kLosX8) return line_of_sight_x8(free, g, a, b, skip, t, n_samples, fused);
 #endif
-  return line_of_sight(free, g, a, b, skip, t, n_samples);
+  return line_of_sight(free, g, a, b, skip, t, n_samples, fused);
 }
 
 // Index of the first of targets[0 .. n_test) not in line of sight of `agent`, else n_targets.
 ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
                        ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
-                       ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test,
+                       ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test, int32_t fused,
                        ffi::ResultBuffer<ffi::S32> first) {
   Batched shape;
   if (!batched_grid(free, &shape))
@@ -657,7 +665,7 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
     const int64_t m = std::min<int64_t>(n_test.typed_data()[n_in.index(b, out)], n_targets);
     int32_t hidden = static_cast<int32_t>(n_targets);
     for (int64_t i = 0; i < m; ++i)
-      if (!los(form, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples)) {
+      if (!los(form, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples, fused != 0)) {
         hidden = static_cast<int32_t>(i);
         break;
       }
@@ -718,15 +726,17 @@ ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
 
 // Each line-of-sight form on its own, for the tests (ctypes, outside XLA): visible[i] = 1 or 0
 // for segment agent[i] -> target[i] (cell coordinates [count, 3]) with skip[i], by `form`
-// (0 one sample at a time, 1 AVX2, 2 AVX-512); returns 0, or -1 where this CPU cannot run it.
-extern "C" int32_t GoflockLineOfSightForm(int32_t form, const uint8_t* free, int64_t nx,
-                                          int64_t ny, int64_t nz, const float* agent,
+// (0 one sample at a time, 1 AVX2, 2 AVX-512) with samples `fused` or not; returns 0, or -1
+// where this CPU cannot run the form.
+extern "C" int32_t GoflockLineOfSightForm(int32_t form, int32_t fused, const uint8_t* free,
+                                          int64_t nx, int64_t ny, int64_t nz, const float* agent,
                                           const float* target, const float* skip, int64_t count,
                                           const float* t, int64_t n_samples, uint8_t* visible) {
   const Grid g{nx, ny, nz};
   if (!form_supported(form, g)) return -1;
   for (int64_t i = 0; i < count; ++i)
-    visible[i] = los(form, free, g, agent + 3 * i, target + 3 * i, skip[i], t, n_samples);
+    visible[i] = los(form, free, g, agent + 3 * i, target + 3 * i, skip[i], t, n_samples,
+                     fused != 0);
   return 0;
 }
 
@@ -758,6 +768,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFirstHidden, FirstHidden,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Attr<int32_t>("fused")
                                   .Ret<ffi::Buffer<ffi::S32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestVoxels, NearestVoxels,
