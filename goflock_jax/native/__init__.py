@@ -360,8 +360,9 @@ def line_of_sight_form(
     i64 = ctypes.c_int64
     fused = xla_fuses_multiply_add() if fused is None else bool(fused)
     status = fn(
-        ctypes.c_int32(LOS_FORMS.index(form)), ctypes.c_int32(fused), ptr(free), *map(i64, free.shape), ptr(agents),
-        ptr(targets), ptr(skip), i64(len(agents)), ptr(t), i64(len(t)), ptr(visible),
+        ctypes.c_int32(LOS_FORMS.index(form)), ctypes.c_int32(fused), ptr(free),
+        *map(i64, free.shape), ptr(agents), ptr(targets), ptr(skip), i64(len(agents)), ptr(t),
+        i64(len(t)), ptr(visible),
     )  # fmt: skip
     return None if status != 0 else visible.astype(bool)
 
