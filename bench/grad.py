@@ -60,35 +60,67 @@ def timed(fn, *args):
     return out, time.perf_counter() - t0, int(stats.temp_size_in_bytes) if stats else None
 
 
+RESOLVED_SE = 2.0  # a derivative is resolved by the batch when |FD| >= 2 standard errors
+
+
+def agreement(entry: dict, unc: dict | None, h: float, tolerance: float) -> tuple[bool, bool]:
+    """(resolved, agrees) of one gain's estimate against central differences at step ``h``.
+
+    Resolved: the difference is at least `RESOLVED_SE` of its standard error over the batch's
+    scenarios away from 0 (always, without ``unc``). A resolved gain agrees when it has the
+    difference's sign and is within ``tolerance`` of it (relative); an unresolved one, whose
+    sign the batch cannot tell, when it is within `RESOLVED_SE` standard errors of it."""
+    fd, se = entry[f"fd_h{h}"], (unc or {}).get(f"se_h{h}", 0.0)
+    if abs(fd) >= RESOLVED_SE * se:
+        return True, entry[f"sign_ok_h{h}"] and entry[f"rel_err_h{h}"] <= tolerance
+    return False, abs(entry["estimate"] - fd) <= RESOLVED_SE * se
+
+
 def markdown_table(result: dict) -> str:
     """The agreement table of a --json result: per variant, each gain's estimate with its
-    relative error against central differences at the reference step, the sign check, cost."""
+    relative error against central differences at the reference step, the sign check, the
+    issue's test (every gain within tolerance), the same test on the gains the batch resolves
+    (`agreement`), cost."""
     st = result["setting"]
-    h, gains = st["reference_step"], st["tuned"]
+    h, gains, tol = st["reference_step"], st["tuned"], st["tolerance"]
     other = [x for x in st["fd_steps"] if x != h]
-    head = "| variant | " + " | ".join(gains) + " | all within tolerance | cost (forwards) |"
-    lines = [head, "|" + "---|" * (len(gains) + 3)]
+    unc = result.get("fd_uncertainty") or {}
+    head = ("| variant | " + " | ".join(gains) + " | all within tolerance"
+            + " | resolved within tolerance, the rest within 2 SE | cost (forwards) |")  # fmt: skip
+    lines = [head, "|" + "---|" * (len(gains) + 4)]
     fd = result["variants"]["pathwise"]["per_gain"]
     for step in st["fd_steps"]:
         cells = " | ".join(f"{fd[g][f'fd_h{step}']:+.4f}" for g in gains)
-        lines.append(f"| central differences, h = {step} | {cells} | – | {2 * len(gains)} |")
-    unc = result.get("fd_uncertainty")
+        lines.append(f"| central differences, h = {step} | {cells} | – | – | {2 * len(gains)} |")
     if unc:  # the scenarios' spread: how well a batch of this size pins the derivative down
         b = st["scenarios"]
         for step in st["fd_steps"]:
             cells = " | ".join(f"±{unc[g][f'se_h{step}']:.4f}" for g in gains)
             label = f"standard error of the above ({b} scenarios), h = {step}"
-            lines.append(f"| {label} | {cells} | – | – |")
+            lines.append(f"| {label} | {cells} | – | – | – |")
+        cells = " | ".join(
+            "yes" if agreement(fd[g], unc[g], h, tol)[0] else "no" for g in gains
+        )
+        lines.append(f"| resolved (\|FD\| ≥ {RESOLVED_SE:g} SE), h = {h} | {cells} | – | – | – |")
     for name, row in result["variants"].items():
-        cells = []
+        cells, agree = [], []
         for g in gains:
             e = row["per_gain"][g]
-            mark = "" if e[f"sign_ok_h{h}"] else " ✗sign"
-            cells.append(f"{e['estimate']:+.3f} ({100 * e[f'rel_err_h{h}']:.0f} %{mark})")
+            resolved, ok = agreement(e, unc.get(g), h, tol)
+            agree.append(ok)
+            if resolved:
+                mark = "" if e[f"sign_ok_h{h}"] else " ✗sign"
+                cells.append(f"{e['estimate']:+.3f} ({100 * e[f'rel_err_h{h}']:.0f} %{mark})")
+            else:
+                n_se = abs(e["estimate"] - e[f"fd_h{h}"]) / unc[g][f"se_h{h}"]
+                cells.append(f"{e['estimate']:+.3f} ({n_se:.1f} SE)")
         ok = "yes" if row["passes"] else "no"
         cost = f"{row['cost_vs_forward']:.1f}"
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {ok} | {cost} |")
+        resolved_ok = "yes" if all(agree) else "no"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {ok} | {resolved_ok} | {cost} |")
     note = f"relative error against h = {h}" + (f" (the other step: {other})" if other else "")
+    note += (f"; a gain the batch does not resolve shows its distance to the difference in "
+             f"standard errors")  # fmt: skip
     return "\n".join(lines) + f"\n\n({note})\n"
 
 

@@ -401,3 +401,28 @@ def test_flight_comparison_uses_wilson_intervals_and_counts(tmp_path):
         "all": False,
     }  # fmt: skip
     assert out["good"]["beats_baseline"]["all"]
+
+
+def test_bench_agreement_tests_unresolved_gains_within_their_standard_error():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "bench/grad.py"
+    spec = importlib.util.spec_from_file_location("bench_grad", path)
+    grad = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(grad)
+
+    def entry(estimate, fd):
+        rel = abs(estimate - fd) / abs(fd)
+        return {"estimate": estimate, "fd_h0.1": fd, "sign_ok_h0.1": estimate * fd > 0,
+                "rel_err_h0.1": rel}  # fmt: skip
+
+    se = {"se_h0.1": 1.0}
+    # |FD| = 3 SE: resolved, so the sign and the 25 % test decide
+    assert grad.agreement(entry(3.5, 3.0), se, 0.1, 0.25) == (True, True)
+    assert grad.agreement(entry(4.0, 3.0), se, 0.1, 0.25) == (True, False)  # 33 % off
+    # |FD| = 1 SE: unresolved, any estimate within 2 SE of it agrees, whatever its sign
+    assert grad.agreement(entry(-0.9, 1.0), se, 0.1, 0.25) == (False, True)
+    assert grad.agreement(entry(-1.1, 1.0), se, 0.1, 0.25) == (False, False)
+    # without a standard error every difference counts as resolved
+    assert grad.agreement(entry(-0.9, 1.0), None, 0.1, 0.25) == (True, False)
