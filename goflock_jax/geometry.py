@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from goflock_jax import native
 from goflock_jax.numerics import TINY, safe_norm
 from goflock_jax.types import World, pytree_dataclass
 
@@ -585,14 +586,24 @@ def known_grid_origin(world: World) -> jax.Array:
 
 
 def rasterize(
-    world: World, origin, cell, shape: tuple[int, int, int], inflate, index: GeometryIndex = None
+    world: World,
+    origin,
+    cell,
+    shape: tuple[int, int, int],
+    inflate,
+    index: GeometryIndex = None,
+    kernels: str = "xla",
 ) -> jax.Array:
     """bool[X, Y, Z]: cell (i, j, k) is occupied when the signed distance at its centre
     ``origin + (idx + 0.5) * cell`` is < ``inflate``. ``shape`` is static; one x-slab at a time.
     With a `geometry_index` of the world built from the same ``origin`` the distances run
     through it: the same occupancy (tested; only a centre within float32 rounding of
     ``inflate`` could differ), a few candidates per cell instead of every primitive (faster
-    where `index_pays`)."""
+    where `index_pays`). Without an index, in a world without ellipsoid slots, the native
+    kernel runs where ``kernels`` resolves to it, the component-wise formulas are in use and
+    XLA's code rounds every product (`_native_rasterizes`): the same bits."""
+    if index is None and world.capacity[2] == 0 and _native_rasterizes(kernels):
+        return _rasterize_native(world, origin, cell, shape, inflate)
     per_index_cell = _cells_per_index_cell(cell)
     if index is not None and per_index_cell is not None:
         return _rasterize_by_index_cell(world, index, origin, cell, shape, inflate, per_index_cell)
@@ -611,6 +622,29 @@ def rasterize(
         return (sd < inflate).reshape(ny, nz)
 
     return jax.lax.map(slab, jnp.arange(nx, dtype=jnp.float32))
+
+
+def _native_rasterizes(kernels: str) -> bool:
+    """The native kernel computes the component-wise formulas (`FLAT_PRIMITIVES`), rounding
+    every product."""
+    return FLAT_PRIMITIVES and native.use_native(kernels) and not native.xla_fuses_multiply_add()
+
+
+def _rasterize_native(world: World, origin, cell, shape, inflate) -> jax.Array:
+    """`rasterize` of boxes and cylinders by `native.rasterize`, its per-primitive constants
+    computed here as `_box` and `_cylinder` compute them (cos and sin by XLA)."""
+    h = 0.5 * world.box_size
+    yaw = world.box_yaw
+    box = jnp.concatenate(
+        [world.box_center, jnp.cos(yaw)[..., None], jnp.sin(yaw)[..., None], h], -1
+    )
+    z0, z1 = world.cyl_z[..., 0], world.cyl_z[..., 1]
+    cyl = jnp.concatenate(
+        [world.cyl_center, world.cyl_radius[..., None],
+         jnp.stack([0.5 * (z0 + z1), 0.5 * (z1 - z0)], -1)], -1,
+    )  # fmt: skip
+    origin = jnp.asarray(origin, jnp.float32)
+    return native.rasterize(origin, box, world.box_mask, cyl, world.cyl_mask, cell, inflate, shape)
 
 
 def _cells_per_index_cell(cell) -> int | None:

@@ -59,7 +59,7 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
         shape = geometry.index_shape(cfg.planner.grid_shape, cfg.planner.grid_cell)
         index = geometry.geometry_index(world, origin, shape)
     occupied = geometry.rasterize(
-        world, origin, cfg.planner.grid_cell, cfg.planner.grid_shape, inflate, index
+        world, origin, cfg.planner.grid_cell, cfg.planner.grid_shape, inflate, index, cfg.kernels
     )
     goal_cell = grid_astar.world_to_cell(world.goal, origin, cfg.planner.grid_cell)
     seed = grid_astar.goal_seed(cfg.planner.grid_shape, goal_cell)

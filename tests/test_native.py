@@ -379,3 +379,68 @@ def _cpu_flags() -> set[str]:
             if line.startswith("flags"):
                 return set(line.split(":", 1)[1].split())
     return set()
+
+
+def _boxes_and_cylinders(rng, n_box, n_cyl, capacity=8):
+    """A random world of yawed boxes and finite vertical cylinders over 24 x 16 x 6 m, padded to
+    ``capacity`` slots of each kind, without ellipsoid slots (the native rasterisation's case)."""
+    from goflock_jax import world as world_lib
+
+    def yaw():
+        return float(rng.choice([0.0, np.pi / 2, rng.uniform(-np.pi, np.pi)]))
+
+    boxes = [{"center": rng.uniform([0, -8, -1], [24, 8, 5]).tolist(),
+              "size": rng.uniform(0.1, 4.0, 3).tolist(), "yaw": yaw()}
+             for _ in range(n_box)]  # fmt: skip
+    cyls = [{"center": rng.uniform([0, -8], [24, 8]).tolist(),
+             "radius": float(rng.uniform(0.05, 1.5)),
+             "z": sorted(rng.uniform(-1, 7, 2).tolist())} for _ in range(n_cyl)]  # fmt: skip
+    w = world_lib.make_world(boxes=boxes, cylinders=cyls, bounds=[[0, -8, 0], [24, 8, 6]],
+                             starts=[[1, 0, 1]], goal=[23, 0, 1])  # fmt: skip
+    w = world_lib.pad_world(w, (capacity, capacity, 1))
+    return world_lib.fit_capacity(w, multiple=capacity, drop_unused=True)
+
+
+def test_rasterize_equals_jax_including_the_threshold(monkeypatch):
+    """Random worlds (yawed boxes, cylinders, padding slots), vmapped: every cell agrees with
+    `geometry.rasterize` in JAX at inflations 0 and 0.55 m and, per world, at the float32
+    distances of 24 cell centres (as JAX computes them) and the next float above each, where
+    the centre's cell turns from free to occupied: one float of difference in a distance there
+    shows."""
+    from goflock_jax import geometry
+    from goflock_jax import world as world_lib
+
+    if native.xla_fuses_multiply_add():
+        pytest.skip("XLA's code fuses multiply-adds here: geometry.rasterize runs in JAX")
+    shape, cell, n_worlds, n_probe = (40, 28, 10), 0.6, 8, 24
+
+    def raster(kernels):
+        return jax.jit(jax.vmap(lambda w, inflate: geometry.rasterize(
+            w, geometry.known_grid_origin(w), cell, shape, inflate, None, kernels)))  # fmt: skip
+
+    rng = np.random.default_rng(5)
+    worlds = [_boxes_and_cylinders(rng, int(rng.integers(0, 9)), int(rng.integers(0, 9)))
+              for _ in range(n_worlds)]  # fmt: skip
+    batch = world_lib.stack_worlds(worlds)
+    idx = rng.integers(0, shape, (n_worlds, n_probe, 3))
+    centres = batch.bounds[:, None, 0, :] + (jnp.asarray(idx, jnp.float32) + 0.5) * np.float32(cell)
+    sd = jax.jit(jax.vmap(jax.vmap(geometry.signed_distance, (None, 0))))(batch, centres)
+    signed = np.asarray(sd).ravel()
+    sd = np.abs(signed)  # a probe inside an obstacle: its depth is the threshold
+    probes = jax.tree.map(lambda x: jnp.repeat(x, n_probe, 0), batch)
+    probe_cell = (np.arange(n_worlds * n_probe), *idx.reshape(-1, 3).T)
+    for inflate, probe_occupied in ((sd, False), (np.nextafter(sd, np.float32(np.inf)), True)):
+        want = np.asarray(raster("xla")(probes, jnp.asarray(inflate)))
+        got = np.asarray(raster("native")(probes, jnp.asarray(inflate)))
+        assert np.array_equal(got, want)
+        outside = signed > 0  # the probe's cell sits exactly at the threshold
+        assert np.all(want[probe_cell][outside] == probe_occupied) and outside.sum() > 100
+    for inflate in (np.zeros(n_worlds, np.float32), np.full(n_worlds, 0.55, np.float32)):
+        want = raster("xla")(batch, jnp.asarray(inflate))
+        assert np.array_equal(np.asarray(raster("native")(batch, jnp.asarray(inflate))), want)
+    hlo = raster("native").lower(batch, jnp.asarray(inflate)).as_text()
+    assert "goflock_rasterize" in hlo
+    # the reference formulas (GOFLOCK_REFERENCE_GEOMETRY=1) round otherwise: they stay in JAX
+    monkeypatch.setattr(geometry, "FLAT_PRIMITIVES", False)
+    assert "goflock_rasterize" not in raster("native").lower(batch, jnp.asarray(inflate)).as_text()
+    assert 0 < int(np.asarray(want).sum()) < want.size

@@ -5,7 +5,9 @@ step, whatever the slab size). ``wavefront.cc`` (beside this file) runs them in 
 twin of a JAX function with the same float32 operations on the same operands, so the results
 are bit for bit those of the pure-JAX path (``tests/test_native.py``): the wavefront sweeps
 (:func:`sweep_to_fixed_point`, 2-6x the pure-JAX sweeps in ``bench/wavefront.py``), the path
-descent, line of sight, the nearest occupied voxels and the 3 x 3 x 3 dilation.
+descent, line of sight, the nearest occupied voxels, the 3 x 3 x 3 dilation and the known map's
+rasterisation of boxes and cylinders (:func:`rasterize`, only where XLA's code rounds every
+product: it cannot follow XLA's choice of fused multiply-adds in a long formula).
 
 The library is compiled with the system's C++ compiler the first time it is needed (a few
 seconds), into ``$GOFLOCK_NATIVE_CACHE`` (default ``~/.cache/goflock_jax``) under a name that
@@ -13,7 +15,11 @@ hashes the source, the flags, the jaxlib version, the CPU architecture and the c
 and version, and loaded from there afterwards. On x86-64 Linux it is compiled for several
 instruction sets (GCC ``target_clones``: AVX-512, AVX2, baseline), so a cache shared by
 different machines stays valid; elsewhere (aarch64, macOS) for the baseline of the
-architecture. The compiler gets ``$GOFLOCK_NATIVE_TIMEOUT`` seconds (default 300). The first
+architecture. The line of sight picks its form at run time: 16 samples at a time on AVX-512,
+8 on AVX2 with FMA, one at a time elsewhere (`LOS_FORMS`; `line_of_sight_form` runs one form
+alone, for the tests); every form samples a segment as XLA's code does, with or without fused
+multiply-adds (:func:`xla_fuses_multiply_add`, passed to the kernel as an attribute), so all
+give the same bytes. The compiler gets ``$GOFLOCK_NATIVE_TIMEOUT`` seconds (default 300). The first
 load is serialised by a lock (threads that need the kernels at once build it once). It is used
 only on the CPU backend; ``GOFLOCK_NATIVE=0`` turns it off. Without a compiler, with
 ``GOFLOCK_NATIVE=0``, or if the build fails or times out, a warning says why once and the
@@ -52,8 +58,9 @@ TARGETS = {
     "goflock_dilate_cube3": "GoflockDilateCube3",
     "goflock_first_hidden": "GoflockFirstHidden",
     "goflock_nearest_voxels": "GoflockNearestVoxels",
+    "goflock_rasterize": "GoflockRasterize",
 }
-FLAGS = ("-O3", "-ffp-contract=off", "-std=c++17", "-shared", "-fPIC", "-w")
+FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-w")
 DEFAULT_TIMEOUT_S = 300.0
 _FALLBACK = "the planner runs in pure JAX (same results, slower)"
 
@@ -383,3 +390,39 @@ def nearest_voxels(occ, gx, gy, gz):
     out = jax.ShapeDtypeStruct((), jnp.int32)
     call = jax.ffi.ffi_call("goflock_nearest_voxels", (out, out), vmap_method="broadcast_all")
     return call(occ, gx, gy, gz)
+
+
+def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape):
+    """Native twin of ``geometry.rasterize`` over every primitive of a world of boxes and
+    cylinders, for programs whose XLA code does not fuse multiply-adds (the kernel rounds every
+    product; ``geometry.rasterize`` decides). origin f32[..., 3]; box f32[..., NB, 8] (centre,
+    cos and sin of the yaw, half size), box_valid bool[..., NB]; cyl f32[..., NC, 5] (centre
+    xy, radius, z centre, half height), cyl_valid bool[..., NC]; cell, inflate f32[...] (m);
+    shape (X, Y, Z), static. Returns occupied bool[..., X, Y, Z]."""
+    origin, box, cyl = _constant(origin, box, cyl)
+    box_valid, cyl_valid = jnp.asarray(box_valid, bool), jnp.asarray(cyl_valid, bool)
+    batch = origin.shape[:-1]
+    if (
+        origin.shape[-1:] != (3,)
+        or box.shape[:-2] != batch
+        or box.shape[-1:] != (8,)
+        or cyl.shape[:-2] != batch
+        or cyl.shape[-1:] != (5,)
+        or box_valid.shape != box.shape[:-1]
+        or cyl_valid.shape != cyl.shape[:-1]
+    ):
+        raise ValueError(
+            f"rasterize: origin [..., 3], box [..., NB, 8], box_valid [..., NB], cyl [..., NC, 5], "
+            f"cyl_valid [..., NC] with the same leading dims, got {origin.shape}, {box.shape}, "
+            f"{box_valid.shape}, {cyl.shape}, {cyl_valid.shape}"
+        )  # fmt: skip
+    if len(shape) != 3 or min(shape) < 1:
+        raise ValueError(f"rasterize: shape must be 3 positive cell counts, got {shape}")
+    cell_inflate = jnp.stack(jnp.broadcast_arrays(*_constant(cell, inflate)), -1)
+    cell_inflate = jnp.broadcast_to(cell_inflate, (*batch, 2))
+    _require()
+    call = jax.ffi.ffi_call(
+        "goflock_rasterize", jax.ShapeDtypeStruct((*batch, *map(int, shape)), jnp.bool_),
+        vmap_method="broadcast_all",
+    )  # fmt: skip
+    return call(origin, box, box_valid, cyl, cyl_valid, cell_inflate)

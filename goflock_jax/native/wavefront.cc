@@ -6,6 +6,7 @@
 //   GoflockFirstHidden        grid_astar.line_of_sight, in order until one is hidden
 //   GoflockDilateCube3        depth_perception._dilate_cube3
 //   GoflockNearestVoxels      occupancy._nearest_voxels
+//   GoflockRasterize          geometry.rasterize of boxes and cylinders (no FMA: see there)
 //
 // Leading dims of every input are a batch (vmap), each element handled on its own (the path
 // descent and line of sight broadcast inputs that the vmap does not batch: see Broadcast). XLA's CPU
@@ -722,6 +723,115 @@ ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
   }
   return ffi::Error::Success();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Rasterisation of yawed boxes and vertical cylinders (JAX: geometry.rasterize over every
+// primitive, with geometry._box and geometry._cylinder): cell (i, j, k) is occupied when the
+// least signed distance at its centre origin + (idx + 0.5) * cell is < inflate. The same float32
+// operations on the same operands, each rounded (no FMA: the caller runs this only where XLA's
+// code does not fuse multiply-adds); the terms that depend only on (i, j) are computed once
+// per row, the same values. cos and sin of the yaws come from the caller (XLA's own).
+//   Inputs  origin  f32[..., 3]        box  f32[..., NB, 8] (centre, cos, sin, half size)
+//           box_valid  bool[..., NB]   cyl  f32[..., NC, 5] (centre xy, radius, z centre,
+//           half height)               cyl_valid  bool[..., NC]
+//           cell_inflate  f32[..., 2]
+//   Output  occupied  bool[..., X, Y, Z]
+
+constexpr float kFar = 1e6f;        // geometry.FAR: a padding slot's distance
+constexpr float kTinySq = 1e-12f;   // numerics.TINY: |x|^2 at or below which |x| is 0
+
+GF_INLINE float norm_sq_rooted(float sq) { return sq > kTinySq ? std::sqrt(sq) : 0.0f; }
+
+// A cell is occupied when some primitive's distance is < inflate (the same cells as the least
+// distance < inflate). A primitive outside a row's (i, j) column in xy (e01 > 0 for a box,
+// er > 0 for a cylinder) is at least norm_sq_rooted(the xy part) from every cell of the row
+// (float32 rounding is monotone and the z part adds a square >= 0): rows it cannot reach are
+// skipped, exactly.
+GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_t* box_valid,
+                             int64_t nb, const float* cyl, const uint8_t* cyl_valid, int64_t nc,
+                             float cell, float inflate, const Grid& g, uint8_t* occ,
+                             std::vector<float>& pz_buf) {
+  const int64_t Z = g.nz;
+  pz_buf.resize(Z);
+  float* __restrict pz = pz_buf.data();
+  for (int64_t k = 0; k < Z; ++k) pz[k] = origin[2] + (static_cast<float>(k) + 0.5f) * cell;
+  bool padded = false;  // a padding slot's FAR is in the minimum
+  for (int64_t m = 0; m < nb; ++m) padded |= !box_valid[m];
+  for (int64_t m = 0; m < nc; ++m) padded |= !cyl_valid[m];
+  const uint8_t start = padded && kFar < inflate;
+  for (int64_t i = 0; i < g.nx; ++i) {
+    const float px = origin[0] + (static_cast<float>(i) + 0.5f) * cell;
+    for (int64_t j = 0; j < g.ny; ++j) {
+      const float py = origin[1] + (static_cast<float>(j) + 0.5f) * cell;
+      uint8_t* __restrict o = occ + (i * g.ny + j) * Z;
+      for (int64_t k = 0; k < Z; ++k) o[k] = start;
+      for (int64_t m = 0; m < nb; ++m) {
+        if (!box_valid[m]) continue;
+        const float* q = box + 8 * m;  // cx cy cz cos sin hx hy hz
+        const float d0 = px - q[0], d1 = py - q[1];
+        const float q0 = q[3] * d0 + q[4] * d1;
+        const float q1 = (-q[4]) * d0 + q[3] * d1;
+        const float e0 = std::fabs(q0) - q[5], e1 = std::fabs(q1) - q[6];
+        const float e01 = vmax(e0, e1), m0 = vmax(e0, 0.0f), m1 = vmax(e1, 0.0f);
+        const float sq01 = m0 * m0 + m1 * m1;
+        if (e01 > 0.0f && !(norm_sq_rooted(sq01) < inflate)) continue;
+        const float cz = q[2], hz = q[7];
+        for (int64_t k = 0; k < Z; ++k) {
+          const float e2 = std::fabs(pz[k] - cz) - hz;
+          const float m2 = vmax(e2, 0.0f);
+          const float sd = norm_sq_rooted(sq01 + m2 * m2) + vmin(vmax(e01, e2), 0.0f);
+          o[k] |= sd < inflate;
+        }
+      }
+      for (int64_t m = 0; m < nc; ++m) {
+        if (!cyl_valid[m]) continue;
+        const float* q = cyl + 5 * m;  // cx cy r zc hz
+        const float dx = px - q[0], dy = py - q[1];
+        const float er = norm_sq_rooted(dx * dx + dy * dy) - q[2];
+        const float mr = vmax(er, 0.0f), sqr = mr * mr;
+        if (er > 0.0f && !(norm_sq_rooted(sqr) < inflate)) continue;
+        const float zc = q[3], hz = q[4];
+        for (int64_t k = 0; k < Z; ++k) {
+          const float ez = std::fabs(pz[k] - zc) - hz;
+          const float mz = vmax(ez, 0.0f);
+          const float sd = norm_sq_rooted(sqr + mz * mz) + vmin(vmax(er, ez), 0.0f);
+          o[k] |= sd < inflate;
+        }
+      }
+    }
+  }
+}
+
+ffi::Error Rasterize(ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> box,
+                     ffi::Buffer<ffi::PRED> box_valid, ffi::Buffer<ffi::F32> cyl,
+                     ffi::Buffer<ffi::PRED> cyl_valid, ffi::Buffer<ffi::F32> cell_inflate,
+                     ffi::ResultBuffer<ffi::PRED> occupied) {
+  Batched shape;
+  if (!batched_grid(*occupied, &shape))
+    return ffi::Error::InvalidArgument("occupied must be [..., X, Y, Z]");
+  const int64_t batch = shape.batch;
+  const auto bd = box_valid.dimensions(), cd = cyl_valid.dimensions();
+  const int64_t nb = bd.size() ? bd[bd.size() - 1] : 0, nc = cd.size() ? cd[cd.size() - 1] : 0;
+  if (static_cast<int64_t>(origin.element_count()) != 3 * batch ||
+      static_cast<int64_t>(box.element_count()) != 8 * nb * batch ||
+      static_cast<int64_t>(box_valid.element_count()) != nb * batch ||
+      static_cast<int64_t>(cyl.element_count()) != 5 * nc * batch ||
+      static_cast<int64_t>(cyl_valid.element_count()) != nc * batch ||
+      static_cast<int64_t>(cell_inflate.element_count()) != 2 * batch)
+    return ffi::Error::InvalidArgument("rasterize: inputs must share the output's batch");
+  thread_local std::vector<float> pz;
+  const auto* bv = reinterpret_cast<const uint8_t*>(box_valid.typed_data());
+  const auto* cv = reinterpret_cast<const uint8_t*>(cyl_valid.typed_data());
+  auto* out = reinterpret_cast<uint8_t*>(occupied->typed_data());
+  for (int64_t b = 0; b < batch; ++b) {
+    const float* ci = cell_inflate.typed_data() + 2 * b;
+    rasterize_one(origin.typed_data() + 3 * b, box.typed_data() + 8 * nb * b, bv + nb * b, nb,
+                  cyl.typed_data() + 5 * nc * b, cv + nc * b, nc, ci[0], ci[1], shape.g,
+                  out + shape.n * b, pz);
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // Each line-of-sight form on its own, for the tests (ctypes, outside XLA): visible[i] = 1 or 0
@@ -779,3 +889,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestVoxels, NearestVoxels,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockRasterize, Rasterize,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
