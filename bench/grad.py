@@ -98,10 +98,8 @@ def markdown_table(result: dict) -> str:
             cells = " | ".join(f"±{unc[g][f'se_h{step}']:.4f}" for g in gains)
             label = f"standard error of the above ({b} scenarios), h = {step}"
             lines.append(f"| {label} | {cells} | – | – | – |")
-        cells = " | ".join(
-            "yes" if agreement(fd[g], unc[g], h, tol)[0] else "no" for g in gains
-        )
-        lines.append(f"| resolved (\|FD\| ≥ {RESOLVED_SE:g} SE), h = {h} | {cells} | – | – | – |")
+        cells = " | ".join("yes" if agreement(fd[g], unc[g], h, tol)[0] else "no" for g in gains)
+        lines.append(f"| resolved (\\|FD\\| ≥ {RESOLVED_SE:g} SE), h = {h} | {cells} | – | – | – |")
     for name, row in result["variants"].items():
         cells, agree = [], []
         for g in gains:
@@ -119,8 +117,7 @@ def markdown_table(result: dict) -> str:
         resolved_ok = "yes" if all(agree) else "no"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {ok} | {resolved_ok} | {cost} |")
     note = f"relative error against h = {h}" + (f" (the other step: {other})" if other else "")
-    note += (f"; a gain the batch does not resolve shows its distance to the difference in "
-             f"standard errors")  # fmt: skip
+    note += "; a gain the batch does not resolve: its distance to the difference in standard errors"
     return "\n".join(lines) + f"\n\n({note})\n"
 
 
