@@ -3,14 +3,14 @@ perception tick, APF + point mass) against its floor.
 
     python bench/known.py [--batches 1,64,256] [--scenarios pillars,wall] [--t-max 20]
                           [--devices 2] [--no-reference] [--study-runs 768] [--only-study]
-                          [--xla-default] [--json FILE]
+                          [--xla-default] [--repeats 3] [--json FILE]
 
 Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch size:
 
 * drone-seconds simulated per wall-clock second of the studies' chunk runner
-  (``parallel.chunk_runner``, the batch split over ``--devices`` host devices), timed on the call
-  after the first (drone-seconds = 9 x the simulated time of every scenario until it ends or
-  ``--t-max``); compile time (first call minus a timed call);
+  (``parallel.chunk_runner``, the batch split over ``--devices`` host devices), the least of
+  ``--repeats`` timed calls after the first (drone-seconds = 9 x the simulated time of every
+  scenario until it ends or ``--t-max``); compile time (first call minus a timed call);
 * at the largest batch, the same with the reference geometry formulas
   (``geometry.FLAT_PRIMITIVES = False``: boxes and cylinders over [3] vectors, bit for bit
   today's results before the component-wise formulas), measured in the same run, and the ratio;
@@ -58,6 +58,8 @@ def _parse():
     ap.add_argument("--only-study", action="store_true", help="measure the CLI study alone")
     ap.add_argument("--xla-default", action="store_true",
                     help="without BATCH_IDENTITY_FLAGS (XLA's default CPU code)")  # fmt: skip
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed calls per pipeline and stage measurement (the least)")  # fmt: skip
     ap.add_argument("--json", default=None, metavar="FILE")
     return ap.parse_args()
 
@@ -112,6 +114,13 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t
 
 
+def _best(fn, *args):
+    """(output, seconds): the least of ``--repeats`` timed calls (on a machine whose timings
+    vary from run to run, the least disturbed one)."""
+    times = [_timed(fn, *args) for _ in range(ARGS.repeats)]
+    return times[-1][0], min(t for _, t in times)
+
+
 def config(scenario: str, t_max: float) -> Config:
     return make_config(grid_shape=scenarios.SCENARIO_GRID[scenario], t_max=t_max)
 
@@ -127,7 +136,7 @@ def pipeline_rate(scenario: str, batch: int, t_max: float, devices: int) -> dict
     parallel._compiled_chunk_runner.cache_clear()
     run = parallel.chunk_runner(cfg, n_dev)
     (_, traj), first = _timed(run, params, worlds, keys)
-    (_, traj), wall = _timed(run, params, worlds, keys)
+    (_, traj), wall = _best(run, params, worlds, keys)
     drone_s = float(np.asarray(traj.active)[:batch].sum()) * cfg.dt * N_AGENTS
     return {
         "batch": batch, "devices": n_dev, "drone_seconds": drone_s, "wall_s": wall,
@@ -143,7 +152,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     keys = jax.random.split(jax.random.key(0), batch)
     build = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))
     known, _ = _timed(build, worlds)
-    _, t_build = _timed(build, worlds)
+    _, t_build = _best(build, worlds)
     warm = dataclass_replace(cfg, t_max=2.0)
     traj = jax.jit(jax.vmap(lambda w, k, s: sim.rollout(params, warm, w, k, s)))(
         worlds, keys, known
@@ -151,11 +160,11 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
     pos, vel = traj.pos[:, -1], traj.vel[:, -1]
     update = jax.jit(jax.vmap(lambda w, s, p: perception.flock_percepts(cfg, w, s, p)))
     percepts, _ = _timed(update, worlds, known, pos)
-    _, t_update = _timed(update, worlds, known, pos)
+    _, t_update = _best(update, worlds, known, pos)
     # the update's two parts: w1 (path descent + line of sight) and the exact geometry (w2, w3/w4)
     w1_only = jax.jit(jax.vmap(lambda w, s, p: jax.vmap(lambda q: _w1(cfg, w, s, q))(p)))
     _timed(w1_only, worlds, known, pos)
-    _, t_w1 = _timed(w1_only, worlds, known, pos)
+    _, t_w1 = _best(w1_only, worlds, known, pos)
 
     def ticks(w, p, v, pc):
         def tick(c, _):
@@ -173,7 +182,7 @@ def stage_shares(scenario: str, batch: int, t_max: float) -> dict:
 
     period = jax.jit(jax.vmap(ticks))
     _timed(period, worlds, pos, vel, percepts)
-    _, t_ticks = _timed(period, worlds, pos, vel, percepts)
+    _, t_ticks = _best(period, worlds, pos, vel, percepts)
     periods = cfg.n_ticks / cfg.perception_period
     per_period = {"build": t_build / periods, "perception": t_update, "ticks": t_ticks}
     total = sum(per_period.values())
@@ -303,7 +312,8 @@ def main():
         "cpu": cpu_model(), "cores": os.cpu_count(), "load_before": os.getloadavg(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": a.devices,
-        "t_max": a.t_max, "n_agents": N_AGENTS, "pipeline": {}, "reference": {},
+        "t_max": a.t_max, "n_agents": N_AGENTS, "repeats": a.repeats,
+        "pipeline": {}, "reference": {},
     }  # fmt: skip
     if a.study_runs:
         out["study"] = study_rate(a.study_runs)
