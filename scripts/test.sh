@@ -25,19 +25,23 @@ part() {  # part NAME COMMAND...: run it and print its wall time; its status is 
     return "$status"
 }
 
-lane_a() {  # the first half of the test files, then the pure-JAX pass
+pure_jax() {  # part 3 on the given files
+    part "pure JAX (GOFLOCK_NATIVE=0)" env GOFLOCK_NATIVE=0 python -m pytest -q --durations=10 "$@"
+}
+
+lane_a() {  # the first half of the test files, and a half of the pure-JAX pass
     local status=0
     part "default suite (a-o)" python -m pytest -q --durations=10 "$@" tests/test_[a-o]*.py || status=1
-    part "pure JAX (GOFLOCK_NATIVE=0)" env GOFLOCK_NATIVE=0 python -m pytest -q --durations=10 "$@" \
-        tests/test_depth_perception.py tests/test_grid_astar.py \
-        tests/test_occupancy.py tests/test_sim.py || status=1
+    pure_jax "$@" tests/test_depth_perception.py tests/test_grid_astar.py \
+        tests/test_occupancy.py || status=1
     part "slow (a-o)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[a-o]*.py || status=1
     return "$status"
 }
 
-lane_b() {  # the second half of the test files
+lane_b() {  # the second half of the test files, and the other half of the pure-JAX pass
     local status=0
     part "default suite (p-z)" python -m pytest -q --durations=10 "$@" tests/test_[p-z]*.py || status=1
+    pure_jax "$@" tests/test_sim.py || status=1
     part "slow (p-z)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[p-z]*.py || status=1
     return "$status"
 }

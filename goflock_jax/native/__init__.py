@@ -329,7 +329,7 @@ def xla_fuses_multiply_add() -> bool:
     2^-11 + 2^-24 fused and 2^-11 rounded first."""
     global _fuses
     if _fuses is None:
-        cpu = jax.devices("cpu")[0]
+        cpu = jax.local_devices(backend="cpu")[0]  # this process's own, also under multi-process
         x = np.float32(1 + 2**-12)
         with jax.ensure_compile_time_eval():
             args = [jax.device_put(v, cpu) for v in (np.float32(-1), x, x)]
