@@ -61,7 +61,10 @@ def _parse():
     ap.add_argument("--repeats", type=int, default=3,
                     help="timed calls per pipeline and stage measurement (the least)")  # fmt: skip
     ap.add_argument("--json", default=None, metavar="FILE")
-    return ap.parse_args()
+    args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error(f"--repeats {args.repeats}: must be an integer in [1, inf)")
+    return args
 
 
 ARGS = _parse() if __name__ == "__main__" else None
@@ -117,8 +120,11 @@ def _timed(fn, *args):
 def _best(fn, *args):
     """(output, seconds): the least of ``--repeats`` timed calls (on a machine whose timings
     vary from run to run, the least disturbed one)."""
-    times = [_timed(fn, *args) for _ in range(ARGS.repeats)]
-    return times[-1][0], min(t for _, t in times)
+    best = float("inf")
+    for _ in range(ARGS.repeats):
+        out, seconds = _timed(fn, *args)
+        best = min(best, seconds)
+    return out, best
 
 
 def config(scenario: str, t_max: float) -> Config:

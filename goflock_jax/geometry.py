@@ -644,7 +644,9 @@ def _rasterize_native(world: World, origin, cell, shape, inflate) -> jax.Array:
          jnp.stack([0.5 * (z0 + z1), 0.5 * (z1 - z0)], -1)], -1,
     )  # fmt: skip
     origin = jnp.asarray(origin, jnp.float32)
-    return native.rasterize(origin, box, world.box_mask, cyl, world.cyl_mask, cell, inflate, shape)
+    return native.rasterize(
+        origin, box, world.box_mask, cyl, world.cyl_mask, cell, inflate, shape, FAR
+    )
 
 
 def _cells_per_index_cell(cell) -> int | None:

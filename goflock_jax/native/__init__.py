@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from goflock_jax.numerics import TINY
 from goflock_jax.params import KERNELS
 
 SOURCE = pathlib.Path(__file__).with_name("wavefront.cc")
@@ -392,13 +393,14 @@ def nearest_voxels(occ, gx, gy, gz):
     return call(occ, gx, gy, gz)
 
 
-def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape):
+def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape, far: float):
     """Native twin of ``geometry.rasterize`` over every primitive of a world of boxes and
     cylinders, for programs whose XLA code does not fuse multiply-adds (the kernel rounds every
     product; ``geometry.rasterize`` decides). origin f32[..., 3]; box f32[..., NB, 8] (centre,
     cos and sin of the yaw, half size), box_valid bool[..., NB]; cyl f32[..., NC, 5] (centre
     xy, radius, z centre, half height), cyl_valid bool[..., NC]; cell, inflate f32[...] (m);
-    shape (X, Y, Z), static. Returns occupied bool[..., X, Y, Z]."""
+    shape (X, Y, Z), static; far (m), the distance of a padding slot (``geometry.FAR``).
+    Returns occupied bool[..., X, Y, Z]."""
     origin, box, cyl = _constant(origin, box, cyl)
     box_valid, cyl_valid = jnp.asarray(box_valid, bool), jnp.asarray(cyl_valid, bool)
     batch = origin.shape[:-1]
@@ -425,4 +427,13 @@ def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape):
         "goflock_rasterize", jax.ShapeDtypeStruct((*batch, *map(int, shape)), jnp.bool_),
         vmap_method="broadcast_all",
     )  # fmt: skip
-    return call(origin, box, box_valid, cyl, cyl_valid, cell_inflate)
+    return call(
+        origin,
+        box,
+        box_valid,
+        cyl,
+        cyl_valid,
+        cell_inflate,
+        far=np.float32(far),
+        tiny=np.float32(TINY),
+    )

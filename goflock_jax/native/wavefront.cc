@@ -735,12 +735,11 @@ ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
 //           box_valid  bool[..., NB]   cyl  f32[..., NC, 5] (centre xy, radius, z centre,
 //           half height)               cyl_valid  bool[..., NC]
 //           cell_inflate  f32[..., 2]
+//   Attrs   far  f32 (geometry.FAR: a padding slot's distance)
+//           tiny  f32 (numerics.TINY: |x|^2 at or below which |x| is 0)
 //   Output  occupied  bool[..., X, Y, Z]
 
-constexpr float kFar = 1e6f;        // geometry.FAR: a padding slot's distance
-constexpr float kTinySq = 1e-12f;   // numerics.TINY: |x|^2 at or below which |x| is 0
-
-GF_INLINE float norm_sq_rooted(float sq) { return sq > kTinySq ? std::sqrt(sq) : 0.0f; }
+GF_INLINE float norm_sq_rooted(float sq, float tiny) { return sq > tiny ? std::sqrt(sq) : 0.0f; }
 
 // A cell is occupied when some primitive's distance is < inflate (the same cells as the least
 // distance < inflate). A primitive outside a row's (i, j) column in xy (e01 > 0 for a box,
@@ -749,8 +748,8 @@ GF_INLINE float norm_sq_rooted(float sq) { return sq > kTinySq ? std::sqrt(sq) :
 // skipped, exactly.
 GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_t* box_valid,
                              int64_t nb, const float* cyl, const uint8_t* cyl_valid, int64_t nc,
-                             float cell, float inflate, const Grid& g, uint8_t* occ,
-                             std::vector<float>& pz_buf) {
+                             float cell, float inflate, float far, float tiny, const Grid& g,
+                             uint8_t* occ, std::vector<float>& pz_buf) {
   const int64_t Z = g.nz;
   pz_buf.resize(Z);
   float* __restrict pz = pz_buf.data();
@@ -758,7 +757,7 @@ GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_
   bool padded = false;  // a padding slot's FAR is in the minimum
   for (int64_t m = 0; m < nb; ++m) padded |= !box_valid[m];
   for (int64_t m = 0; m < nc; ++m) padded |= !cyl_valid[m];
-  const uint8_t start = padded && kFar < inflate;
+  const uint8_t start = padded && far < inflate;
   for (int64_t i = 0; i < g.nx; ++i) {
     const float px = origin[0] + (static_cast<float>(i) + 0.5f) * cell;
     for (int64_t j = 0; j < g.ny; ++j) {
@@ -774,12 +773,12 @@ GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_
         const float e0 = std::fabs(q0) - q[5], e1 = std::fabs(q1) - q[6];
         const float e01 = vmax(e0, e1), m0 = vmax(e0, 0.0f), m1 = vmax(e1, 0.0f);
         const float sq01 = m0 * m0 + m1 * m1;
-        if (e01 > 0.0f && !(norm_sq_rooted(sq01) < inflate)) continue;
+        if (e01 > 0.0f && !(norm_sq_rooted(sq01, tiny) < inflate)) continue;
         const float cz = q[2], hz = q[7];
         for (int64_t k = 0; k < Z; ++k) {
           const float e2 = std::fabs(pz[k] - cz) - hz;
           const float m2 = vmax(e2, 0.0f);
-          const float sd = norm_sq_rooted(sq01 + m2 * m2) + vmin(vmax(e01, e2), 0.0f);
+          const float sd = norm_sq_rooted(sq01 + m2 * m2, tiny) + vmin(vmax(e01, e2), 0.0f);
           o[k] |= sd < inflate;
         }
       }
@@ -787,14 +786,14 @@ GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_
         if (!cyl_valid[m]) continue;
         const float* q = cyl + 5 * m;  // cx cy r zc hz
         const float dx = px - q[0], dy = py - q[1];
-        const float er = norm_sq_rooted(dx * dx + dy * dy) - q[2];
+        const float er = norm_sq_rooted(dx * dx + dy * dy, tiny) - q[2];
         const float mr = vmax(er, 0.0f), sqr = mr * mr;
-        if (er > 0.0f && !(norm_sq_rooted(sqr) < inflate)) continue;
+        if (er > 0.0f && !(norm_sq_rooted(sqr, tiny) < inflate)) continue;
         const float zc = q[3], hz = q[4];
         for (int64_t k = 0; k < Z; ++k) {
           const float ez = std::fabs(pz[k] - zc) - hz;
           const float mz = vmax(ez, 0.0f);
-          const float sd = norm_sq_rooted(sqr + mz * mz) + vmin(vmax(er, ez), 0.0f);
+          const float sd = norm_sq_rooted(sqr + mz * mz, tiny) + vmin(vmax(er, ez), 0.0f);
           o[k] |= sd < inflate;
         }
       }
@@ -805,7 +804,7 @@ GF_CLONES void rasterize_one(const float* origin, const float* box, const uint8_
 ffi::Error Rasterize(ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> box,
                      ffi::Buffer<ffi::PRED> box_valid, ffi::Buffer<ffi::F32> cyl,
                      ffi::Buffer<ffi::PRED> cyl_valid, ffi::Buffer<ffi::F32> cell_inflate,
-                     ffi::ResultBuffer<ffi::PRED> occupied) {
+                     float far, float tiny, ffi::ResultBuffer<ffi::PRED> occupied) {
   Batched shape;
   if (!batched_grid(*occupied, &shape))
     return ffi::Error::InvalidArgument("occupied must be [..., X, Y, Z]");
@@ -826,8 +825,8 @@ ffi::Error Rasterize(ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> box,
   for (int64_t b = 0; b < batch; ++b) {
     const float* ci = cell_inflate.typed_data() + 2 * b;
     rasterize_one(origin.typed_data() + 3 * b, box.typed_data() + 8 * nb * b, bv + nb * b, nb,
-                  cyl.typed_data() + 5 * nc * b, cv + nc * b, nc, ci[0], ci[1], shape.g,
-                  out + shape.n * b, pz);
+                  cyl.typed_data() + 5 * nc * b, cv + nc * b, nc, ci[0], ci[1], far, tiny,
+                  shape.g, out + shape.n * b, pz);
   }
   return ffi::Error::Success();
 }
@@ -898,4 +897,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockRasterize, Rasterize,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("far")
+                                  .Attr<float>("tiny")
                                   .Ret<ffi::Buffer<ffi::PRED>>());
