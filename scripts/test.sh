@@ -5,7 +5,8 @@
 #   3. the pure-JAX path (GOFLOCK_NATIVE=0: what runs without a compiler and on a GPU): the
 #      perception, planner, occupancy and simulation tests again (the native-fallback tests
 #      set GOFLOCK_NATIVE in each process they start, so the default suite covers them);
-#   4. the slow tests (-m slow), in two halves.
+#   4. the slow tests (-m slow), in two halves (test_imports.py's slow test, 80 s, runs in lane B:
+#      lane A is the longer one).
 # Parts 2-4 run in two lanes side by side: a test spends most of its time in XLA's compiler,
 # which uses one core, so two pytest processes keep both cores of a 2-core machine busy (and
 # one process per part keeps compiled programs from piling up in one long process). The lanes'
@@ -34,7 +35,8 @@ lane_a() {  # the first half of the test files, and a half of the pure-JAX pass
     part "default suite (a-o)" python -m pytest -q --durations=10 "$@" tests/test_[a-o]*.py || status=1
     pure_jax "$@" tests/test_depth_perception.py tests/test_grid_astar.py \
         tests/test_occupancy.py || status=1
-    part "slow (a-o)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[a-o]*.py || status=1
+    part "slow (a-h, j-o)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[a-hj-o]*.py \
+        || status=1
     return "$status"
 }
 
@@ -42,7 +44,8 @@ lane_b() {  # the second half of the test files, and the other half of the pure-
     local status=0
     part "default suite (p-z)" python -m pytest -q --durations=10 "$@" tests/test_[p-z]*.py || status=1
     pure_jax "$@" tests/test_sim.py || status=1
-    part "slow (p-z)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[p-z]*.py || status=1
+    part "slow (i, p-z)" python -m pytest -q --durations=10 -m slow "$@" tests/test_[ip-z]*.py \
+        || status=1
     return "$status"
 }
 
