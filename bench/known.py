@@ -216,6 +216,7 @@ def _w1(cfg, w, known, p):
         known.free, known.dist, grid_astar.world_to_cell(p, known.origin, cell),
         grid_astar.world_to_cell(w.goal, known.origin, cell), cfg.planner.path_steps,
         grid_astar.los_samples(cfg.planner.grid_shape), kernels=cfg.kernels,
+        clearance=known.clearance, steps=known.steps,
     )  # fmt: skip
     return plan.w1_cell
 

@@ -379,6 +379,31 @@ def line_of_sight(free, a, b, n_samples: int, skip_start=0.0):
     return jnp.all(ok)
 
 
+def chessboard_clearance(free, cap: int = native.CLEARANCE_CAP, kernels: str = "auto"):
+    """uint8[X,Y,Z]: per cell the Chebyshev distance in cells to the nearest non-free cell of
+    ``free`` bool[X,Y,Z], at most ``cap`` (static, 1..255; cap where the grid has none), 0 on
+    non-free cells. Every cell within distance clearance - 1 of a cell is free (cells outside
+    the grid count as free, as in :func:`line_of_sight`), which lets the native line of sight
+    skip samples (``select_w1``'s ``clearance``)."""
+    if not 1 <= int(cap) <= 255:
+        raise ValueError(f"chessboard_clearance: cap must be in 1..255, got {cap}")
+    if native.use_native(kernels):
+        return native.clearance(free, cap)
+    return _chessboard_clearance_xla(free, cap)
+
+
+def _chessboard_clearance_xla(free, cap: int):
+    """Pure-JAX :func:`chessboard_clearance`: ``cap`` rounds of d = min(d, min over the
+    3 x 3 x 3 neighbourhood of d + 1) from d = where(free, cap, 0)."""
+    d = jnp.where(jnp.asarray(free, bool), cap, 0).astype(jnp.int32)
+
+    def grow(_, d):
+        pooled = lax.reduce_window(d, cap, lax.min, (3, 3, 3), (1, 1, 1), "SAME")
+        return jnp.minimum(d, pooled + 1)
+
+    return lax.fori_loop(0, int(cap), grow, d).astype(jnp.uint8)
+
+
 # ----------------------------------------------------------------------------------------------
 # Path descent
 
@@ -404,7 +429,7 @@ def _escape_step(dpad, c):
     return jnp.where(jnp.isfinite(score[k]), nbr[k], c)
 
 
-def descend_path(dist, start, n_steps: int, kernels: str = "auto"):
+def descend_path(dist, start, n_steps: int, kernels: str = "auto", steps=None):
     """Descent path ``int32[n_steps+1, 3]`` down ``dist: f32[X,Y,Z]`` from cell ``start: int[3]``.
 
     path[0] = start. Each step moves to the 26-neighbour minimising ``dist[nbr] + step_cost``
@@ -412,12 +437,41 @@ def descend_path(dist, start, n_steps: int, kernels: str = "auto"):
     goal/a minimum, or on an inf cell). If ``dist[start]`` is inf (agent inside an inflated
     obstacle) the first step instead jumps to the finite cell of the 5x5x5 neighbourhood
     minimising ``dist + Euclidean offset`` (stays put if there is none). Out-of-grid = inf.
+    ``steps`` (optional): :func:`descent_steps` of dist, which the native kernel looks the
+    26-neighbour steps up in (the same path); the pure-JAX path ignores it.
     """
     if n_steps < 1:
         raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
     if native.use_native(kernels):  # the same steps in C++, stopping when stopped
-        return native.descend_path(dist, start, n_steps)
+        return native.descend_path(dist, start, n_steps, steps)
     return _descend_path_xla(dist, start, n_steps)
+
+
+STAY = 26  # descent_steps' code of a cell the descent stays at
+
+
+def descent_steps(dist, kernels: str = "auto"):
+    """uint8[X,Y,Z]: each cell's 26-neighbour step of :func:`descend_path` down ``dist``
+    f32[X,Y,Z]: the index into the 26 offsets (itertools.product order) of the neighbour
+    minimising dist + step cost (first on ties), when its dist is below the cell's, else
+    ``STAY``. A function of the cell alone, so a known map computes it once."""
+    if native.use_native(kernels):
+        return native.descent_steps(dist)
+    return _descent_steps_xla(dist)
+
+
+def _descent_steps_xla(dist):
+    """Pure-JAX :func:`descent_steps` (`_descend_step` at every cell)."""
+    dist = jnp.asarray(dist, jnp.float32)
+    dpad = jnp.pad(dist, 1, constant_values=INF)
+    nx, ny, nz = dist.shape
+    dn = jnp.stack([
+        dpad[1 + o[0] : 1 + o[0] + nx, 1 + o[1] : 1 + o[1] + ny, 1 + o[2] : 1 + o[2] + nz]
+        for o in _OFFS26
+    ], -1)  # fmt: skip
+    k = jnp.argmin(dn + _COST26, -1)
+    best = jnp.take_along_axis(dn, k[..., None], -1)[..., 0]
+    return jnp.where(best < dist, k, STAY).astype(jnp.uint8)
 
 
 def _descend_path_xla(dist, start, n_steps: int):
@@ -483,6 +537,8 @@ def select_w1(
     n_los_samples: int,
     skip_cells: float = 1.5,
     kernels: str = "auto",
+    clearance=None,
+    steps=None,
 ) -> W1Result:
     """Target waypoint w1 for one agent (GO-Flock perception module), in cell coordinates.
 
@@ -496,6 +552,11 @@ def select_w1(
     * If the agent's own cell is occupied (inside the inflation), LOS ignores the first
       ``skip_cells`` cells of every segment.
     * If no finite path exists, found = False and w1 = goal (fallback).
+
+    ``clearance`` (optional): :func:`chessboard_clearance` of ``free``; the native line of
+    sight then skips samples it proves free (the same result). ``steps`` (optional):
+    :func:`descent_steps` of ``dist``, which the native descent looks its steps up in. The
+    pure-JAX path ignores both.
     """
     free = jnp.asarray(free, bool)
     dist = jnp.asarray(dist, jnp.float32)
@@ -512,16 +573,20 @@ def select_w1(
     def los(target):
         return line_of_sight(free, agent, target, n_los_samples, skip_of(target))
 
-    path = descend_path(dist, start, n_steps, kernels)
+    path = descend_path(dist, start, n_steps, kernels, steps)
     pathf = path.astype(jnp.float32)
     if native.use_native(kernels) and n_los_samples >= 2:  # the same samples in C++, cell by cell
         t = jnp.linspace(0.0, 1.0, n_los_samples, dtype=jnp.float32)
-        hidden_goal = native.first_hidden(free, agent, goal[None], skip_of(goal)[None], t, 1)
+        hidden_goal = native.first_hidden(
+            free, agent, goal[None], skip_of(goal)[None], t, 1, clearance
+        )
         goal_los = hidden_goal == 1
         goal_visible = _inside(free.shape, goal) & goal_los
         # w1 is the goal when it is visible: the path's visibility is then not needed
         n_test = jnp.where(goal_visible, 0, _n_distinct(pathf))
-        first = native.first_hidden(free, agent, pathf, jax.vmap(skip_of)(pathf), t, n_test)
+        first = native.first_hidden(
+            free, agent, pathf, jax.vmap(skip_of)(pathf), t, n_test, clearance
+        )
     else:
         goal_los, first = los(goal), _first_hidden(los, pathf)
         goal_visible = _inside(free.shape, goal) & goal_los

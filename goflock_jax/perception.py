@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import geometry, grid_astar
+from goflock_jax import geometry, grid_astar, native
 from goflock_jax.params import Config
 from goflock_jax.types import Params, Percept, World, pytree_dataclass
 
@@ -30,12 +30,18 @@ class KnownMap:
                             [origin, origin + cell))
     converged  bool[]       the wavefront reached its fixed point within
                             Config.planner.wavefront_rounds
+    clearance  u8[X,Y,Z]    `grid_astar.chessboard_clearance` of free, which the native line
+                            of sight walks by
+    steps      u8[X,Y,Z]    `grid_astar.descent_steps` of dist, which the native descent
+                            looks its steps up in (both None where the kernels are not native)
     """
 
     free: jax.Array
     dist: jax.Array
     origin: jax.Array
     converged: jax.Array
+    clearance: jax.Array | None = None
+    steps: jax.Array | None = None
 
 
 # Rasterise through a per-cell candidate index of the primitives (`geometry.geometry_index`: the
@@ -65,7 +71,14 @@ def build_known_map(params: Params, cfg: Config, world: World) -> KnownMap:
     seed = grid_astar.goal_seed(cfg.planner.grid_shape, goal_cell)
     free = ~occupied | (seed == 0)
     result = grid_astar.wavefront_from_seeds(free, seed, cfg.planner.wavefront_rounds, cfg.kernels)
-    return KnownMap(free=free, dist=result.dist, origin=origin, converged=result.converged)
+    clearance = steps = None
+    if native.use_native(cfg.kernels):  # what the native line of sight and descent run by
+        clearance = grid_astar.chessboard_clearance(free, kernels=cfg.kernels)
+        steps = grid_astar.descent_steps(result.dist, kernels=cfg.kernels)
+    return KnownMap(
+        free=free, dist=result.dist, origin=origin, converged=result.converged,
+        clearance=clearance, steps=steps,
+    )  # fmt: skip
 
 
 def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) -> Percept:
@@ -76,7 +89,7 @@ def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) ->
     plan = grid_astar.select_w1(
         known.free, known.dist, agent_cell, goal_cell, cfg.planner.path_steps,
         grid_astar.los_samples(cfg.planner.grid_shape),
-        kernels=cfg.kernels,
+        kernels=cfg.kernels, clearance=known.clearance, steps=known.steps,
     )  # fmt: skip
     w1 = jnp.where(
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)

@@ -1,6 +1,7 @@
 """The native (C++, XLA FFI) planner kernels against their pure-JAX references, bit for bit,
 and the depth backend with and without them."""
 
+import itertools
 import os
 import subprocess
 import sys
@@ -137,14 +138,37 @@ def test_descend_equal_jax(seed):
     blocked = np.argwhere(~np.asarray(free))
     starts = [rng.integers(-3, np.array(shape) + 3) for _ in range(12)]  # incl. outside
     starts += list(blocked[:6])  # inside obstacles: the escape step
+    steps = native.descent_steps(dist)
     for s in starts:
         s = jnp.asarray(s, jnp.int32)
         want = grid_astar._descend_path_xla(dist, s, 30)
         assert bool(jnp.array_equal(native.descend_path(dist, s, 30), want)), s
+        assert bool(jnp.array_equal(native.descend_path(dist, s, 30, steps), want)), s
     batch = jnp.asarray(np.stack(starts[:5]), jnp.int32)
     want = jax.vmap(lambda s: grid_astar._descend_path_xla(dist, s, 30))(batch)
-    got = jax.jit(jax.vmap(lambda s: native.descend_path(dist, s, 30)))(batch)
-    assert bool(jnp.array_equal(got, want))
+    for st in (None, steps):
+        got = jax.jit(jax.vmap(lambda s, st=st: native.descend_path(dist, s, 30, st)))(batch)
+        assert bool(jnp.array_equal(got, want))
+
+
+@pytest.mark.parametrize("shape", [(23, 17, 12), (5, 7, 1), (1, 1, 1), (3, 40, 2)])
+def test_descent_steps_equal_jax(shape):
+    """Each cell's step (native, batched) against the pure-JAX twin (`_descend_step` at every
+    cell), on distances with ties (integer-valued), +inf cells and a grid with no finite cell;
+    the steps of the finite cells move to a neighbour of smaller distance."""
+    rng = np.random.default_rng(len(shape) + shape[0])
+    free, sd = _clutter(rng, shape, 0.3)
+    exact = grid_astar._sweep_to_fixed_point_xla(free, sd, jnp.full(shape, INF), 64, False)[0]
+    ties = jnp.where(jnp.isfinite(exact), jnp.floor(exact), INF)
+    dists = jnp.stack([exact, ties, jnp.full(shape, INF)])
+    got = jax.jit(native.descent_steps)(dists)
+    for d, steps in zip(dists, got, strict=True):
+        assert bool(jnp.array_equal(steps, grid_astar._descent_steps_xla(d)))
+    steps, d = np.asarray(got[0]), np.asarray(exact)
+    moving = np.argwhere(steps != grid_astar.STAY)
+    if len(moving):
+        to = moving + grid_astar._OFFS26[steps[tuple(moving.T)]]
+        assert np.all(d[tuple(to.T)] < d[tuple(moving.T)])
 
 
 def test_descend_unreachable_stays_put():
@@ -351,6 +375,79 @@ def test_line_of_sight_sparse_grid_equals_jax():
         flags = _cpu_flags()
         assert ("avx2" in ran) == ({"avx2", "fma"} <= flags)
         assert ("avx512" in ran) == ("avx512f" in flags)
+
+
+def _blocks(rng, shape, n_blocks):
+    """free bool[shape] with n_blocks random cuboids occupied (open space around them)."""
+    free = np.ones(shape, bool)
+    for _ in range(n_blocks):
+        lo = [int(rng.integers(0, s)) for s in shape]
+        hi = [min(s, lo_i + int(rng.integers(1, 5))) for s, lo_i in zip(shape, lo, strict=True)]
+        free[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = False
+    return free
+
+
+@pytest.mark.parametrize("shape", [(30, 20, 9), (5, 7, 1), (1, 1, 1), (12, 1, 6)])
+@pytest.mark.parametrize("cap", [1, 3, 15, 255])
+def test_clearance_is_the_chessboard_distance_capped(shape, cap):
+    """native.clearance against SciPy's chessboard distance transform (capped; an all-free grid
+    is cap everywhere) and against the pure-JAX twin, on clutter, blocks and an empty grid,
+    batched."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(cap)
+    grids = [rng.uniform(size=shape) > 0.2, _blocks(rng, shape, 3), np.ones(shape, bool)]
+    got = np.asarray(jax.jit(native.clearance, static_argnums=1)(jnp.asarray(np.stack(grids)), cap))
+    for free, clear in zip(grids, got, strict=True):
+        if free.all():
+            want = np.full(shape, cap)
+        else:
+            want = np.minimum(ndimage.distance_transform_cdt(free, metric="chessboard"), cap)
+        assert np.array_equal(clear, want)
+        if cap <= 15:  # the twin runs cap rounds
+            twin = grid_astar.chessboard_clearance(jnp.asarray(free), cap, kernels="xla")
+            assert np.array_equal(np.asarray(twin), clear)
+
+
+def test_line_of_sight_walked_by_clearance_equals_sampling():
+    """The walk by the clearance grid (jumps over samples proven free) gives the answer of every
+    sample tested: on single blocked cells, dense clutter, blocks in open space and an empty
+    grid; short, long, degenerate and partly outside segments, skipped starts; evenly and
+    unevenly spaced samples (the walk's guesses of a jump then miss: each is checked); fused
+    samples and not (NumPy), and through first_hidden against grid_astar.line_of_sight (a
+    shuffled t, which the walk does not take, too)."""
+    rng = np.random.default_rng(5)
+    shape = (40, 24, 8)
+    n = grid_astar.los_samples(shape)
+    t = jnp.linspace(0.0, 1.0, n, dtype=jnp.float32)
+    shuffled = jnp.asarray(rng.permutation(np.asarray(t)))
+    grids = [rng.uniform(size=shape) > 0.03, rng.uniform(size=shape) > 0.3,
+             _blocks(rng, shape, 25), np.ones(shape, bool)]  # fmt: skip
+    m = 400
+    agents = rng.uniform(-1, np.array(shape), (m, 3)).astype(np.float32)
+    agents[:20] = np.round(agents[:20])  # on cell centres
+    reach = rng.choice([0.0, 1.5, 6.0, 60.0], (m, 1))
+    targets = (agents + rng.uniform(-1, 1, (m, 3)) * reach).astype(np.float32)
+    targets[-40:] = np.round(targets[-40:])  # path cells are integers
+    skip = np.where(rng.uniform(size=m) < 0.3, rng.uniform(0, 0.5, m), 0.0).astype(np.float32)
+    uneven = np.sort(rng.uniform(0, 1, n).astype(np.float32) ** 3)
+    uneven[0], uneven[-1] = 0.0, 1.0
+    for free in grids:
+        for fused, ts in itertools.product((False, True), (t, uneven)):
+            want = _numpy_line_of_sight(free, agents, targets, skip, ts, fused)
+            got = native.line_of_sight_walked(free, agents, targets, skip, ts, fused)
+            assert np.array_equal(got, want), fused
+        vis = jax.jit(jax.vmap(lambda a, b, s, f=free: grid_astar.line_of_sight(f, a, b, n, s)))(
+            agents, targets, skip
+        )
+        clear = native.clearance(jnp.asarray(free))
+        for ts in (t, shuffled):
+            got = jax.jit(jax.vmap(lambda a, b, s, ts=ts, f=free, c=clear: native.first_hidden(
+                f, a, b[None], s[None], ts, 1, c
+            )))(agents, targets, skip)  # fmt: skip
+            assert np.array_equal(np.asarray(got) == 1, np.asarray(vis))
+        if not free.all():
+            assert 0.05 < float(np.mean(vis)) < 0.95  # both answers occur
 
 
 def _numpy_line_of_sight(free, agents, targets, skip, t, fused: bool) -> np.ndarray:

@@ -56,8 +56,12 @@ SOURCE = pathlib.Path(__file__).with_name("wavefront.cc")
 TARGETS = {
     "goflock_sweep_to_fixed_point": "GoflockSweepToFixedPoint",
     "goflock_descend_path": "GoflockDescendPath",
+    "goflock_descend_path_steps": "GoflockDescendPathSteps",
+    "goflock_descent_steps": "GoflockDescentSteps",
     "goflock_dilate_cube3": "GoflockDilateCube3",
     "goflock_first_hidden": "GoflockFirstHidden",
+    "goflock_first_hidden_clear": "GoflockFirstHiddenClear",
+    "goflock_clearance": "GoflockClearance",
     "goflock_nearest_voxels": "GoflockNearestVoxels",
     "goflock_rasterize": "GoflockRasterize",
 }
@@ -261,9 +265,10 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init):
     )
 
 
-def descend_path(dist, start, n_steps: int):
+def descend_path(dist, start, n_steps: int, steps=None):
     """Native twin of ``grid_astar.descend_path`` (same contract and results): dist
-    f32[...,X,Y,Z], start int32[...,3] -> path int32[...,n_steps+1,3]."""
+    f32[...,X,Y,Z], start int32[...,3] -> path int32[...,n_steps+1,3]. ``steps`` (optional)
+    uint8[...,X,Y,Z], :func:`descent_steps` of dist: each cell's step looked up, not chosen."""
     (dist,) = _constant(dist)
     start = jnp.asarray(start, jnp.int32)
     if dist.ndim < 3 or start.shape != (*dist.shape[:-3], 3):
@@ -273,13 +278,32 @@ def descend_path(dist, start, n_steps: int):
         )
     if n_steps < 1:
         raise ValueError(f"descend_path: n_steps must be >= 1, got {n_steps}")
+    if steps is not None and (steps.shape != dist.shape or steps.dtype != jnp.uint8):
+        raise ValueError(
+            f"descend_path: steps must be uint8 of dist's shape {dist.shape}, got "
+            f"{steps.dtype}{list(steps.shape)}"
+        )
+    _require()
+    name = "goflock_descend_path" if steps is None else "goflock_descend_path_steps"
+    call = jax.ffi.ffi_call(
+        name, jax.ShapeDtypeStruct((*dist.shape[:-3], n_steps + 1, 3), jnp.int32),
+        vmap_method=_SHARED,
+    )  # fmt: skip
+    return call(dist, start) if steps is None else call(dist, steps, start)
+
+
+def descent_steps(dist):
+    """Native twin of ``grid_astar.descent_steps``: uint8[..., X, Y, Z], each cell's step of
+    the descent down dist f32[..., X, Y, Z] (leading dims a batch)."""
+    (dist,) = _constant(dist)
+    if dist.ndim < 3:
+        raise ValueError(f"descent_steps: dist must be [..., X, Y, Z], got {dist.shape}")
     _require()
     call = jax.ffi.ffi_call(
-        "goflock_descend_path",
-        jax.ShapeDtypeStruct((*dist.shape[:-3], n_steps + 1, 3), jnp.int32),
-        vmap_method=_SHARED,
-    )
-    return call(dist, start)
+        "goflock_descent_steps", jax.ShapeDtypeStruct(dist.shape, jnp.uint8),
+        vmap_method="broadcast_all",
+    )  # fmt: skip
+    return call(dist)
 
 
 def dilate_cube3(occ):
@@ -296,11 +320,13 @@ def dilate_cube3(occ):
     return call(occ)
 
 
-def first_hidden(free, agent, targets, skip, t, n_test):
+def first_hidden(free, agent, targets, skip, t, n_test, clearance=None):
     """Index int32[] of the first of ``targets[:n_test]`` not in line of sight of ``agent``,
     ``len(targets)`` if all are: ``grid_astar.line_of_sight(free, agent, targets[i],
     len(t), skip[i])`` tested in order. free bool[X,Y,Z], agent f32[3], targets f32[n,3],
-    skip f32[n], t f32[S] (the sample fractions, ``jnp.linspace(0, 1, S)``), n_test int32[]."""
+    skip f32[n], t f32[S] (the sample fractions, ``jnp.linspace(0, 1, S)``), n_test int32[].
+    ``clearance`` (optional) uint8[X,Y,Z], :func:`clearance` of ``free``: the segments are
+    walked by it, jumping over samples proven free (the same result, fewer samples)."""
     free = jnp.asarray(free, bool)
     agent, targets, skip, t = _constant(agent, targets, skip, t)
     if free.ndim != 3 or agent.shape != (3,) or targets.ndim != 2 or targets.shape[1] != 3:
@@ -310,12 +336,37 @@ def first_hidden(free, agent, targets, skip, t, n_test):
         )
     if skip.shape != targets.shape[:1] or t.ndim != 1:
         raise ValueError(f"first_hidden: skip [n] and t [S], got {skip.shape}, {t.shape}")
+    if clearance is not None and (clearance.shape != free.shape or clearance.dtype != jnp.uint8):
+        raise ValueError(
+            f"first_hidden: clearance must be uint8 of free's shape {free.shape}, got "
+            f"{clearance.dtype}{list(clearance.shape)}"
+        )
+    _require()
+    name = "goflock_first_hidden" if clearance is None else "goflock_first_hidden_clear"
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct((), jnp.int32), vmap_method=_SHARED)
+    fused = np.int32(xla_fuses_multiply_add())
+    grids = (free,) if clearance is None else (free, clearance)
+    return call(*grids, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32), fused=fused)
+
+
+CLEARANCE_CAP = 15  # cells: clearances are clipped here (a jump of the walk is at most 14 cells)
+
+
+def clearance(free, cap: int = CLEARANCE_CAP):
+    """Native twin of ``grid_astar.chessboard_clearance``: uint8[..., X, Y, Z], per cell the
+    Chebyshev distance in cells to the nearest non-free cell, at most ``cap`` (1..255), 0 on
+    non-free cells. free bool[..., X, Y, Z]; leading dims are a batch."""
+    free = jnp.asarray(free, bool)
+    if free.ndim < 3:
+        raise ValueError(f"clearance: free must be [..., X, Y, Z], got {free.shape}")
+    if not 1 <= int(cap) <= 255:
+        raise ValueError(f"clearance: cap must be in 1..255, got {cap}")
     _require()
     call = jax.ffi.ffi_call(
-        "goflock_first_hidden", jax.ShapeDtypeStruct((), jnp.int32), vmap_method=_SHARED
-    )
-    fused = np.int32(xla_fuses_multiply_add())
-    return call(free, agent, targets, skip, t, jnp.asarray(n_test, jnp.int32), fused=fused)
+        "goflock_clearance", jax.ShapeDtypeStruct(free.shape, jnp.uint8),
+        vmap_method="broadcast_all",
+    )  # fmt: skip
+    return call(free, cap=np.int32(cap))
 
 
 _fuses: bool | None = None
@@ -373,6 +424,32 @@ def line_of_sight_form(
         i64(len(t)), ptr(visible),
     )  # fmt: skip
     return None if status != 0 else visible.astype(bool)
+
+
+def line_of_sight_walked(free, agents, targets, skip, t, fused: bool | None = None) -> np.ndarray:
+    """The kernel's line of sight walked by the :func:`clearance` of ``free`` on its own (tests):
+    visible bool[n], arguments as :func:`line_of_sight_form`'s; t must be ascending (the kernel
+    falls back to the sample-by-sample forms otherwise)."""
+    _require()
+    free = np.ascontiguousarray(free, np.uint8)
+    clear = np.ascontiguousarray(jax.jit(clearance)(free.astype(bool)), np.uint8)
+    agents, targets = (np.ascontiguousarray(x, np.float32) for x in (agents, targets))
+    skip, t = np.ascontiguousarray(skip, np.float32), np.ascontiguousarray(t, np.float32)
+    if free.ndim != 3 or agents.shape != targets.shape or agents.shape[1:] != (3,):
+        raise ValueError(f"line_of_sight_walked: free [X, Y, Z], agents and targets [n, 3], got "
+                         f"{free.shape}, {agents.shape}, {targets.shape}")  # fmt: skip
+    if skip.shape != agents.shape[:1] or t.ndim != 1 or np.any(np.diff(t) < 0):
+        raise ValueError(f"line_of_sight_walked: skip [n] and t [S] ascending, got {skip.shape}, "
+                         f"{t.shape}")  # fmt: skip
+    visible = np.zeros(len(agents), np.uint8)
+    ptr = lambda x: x.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    i64 = ctypes.c_int64
+    fused = xla_fuses_multiply_add() if fused is None else bool(fused)
+    _library.GoflockLineOfSightClear(
+        ctypes.c_int32(fused), ptr(free), ptr(clear), *map(i64, free.shape), ptr(agents),
+        ptr(targets), ptr(skip), i64(len(agents)), ptr(t), i64(len(t)), ptr(visible),
+    )  # fmt: skip
+    return visible.astype(bool)
 
 
 def nearest_voxels(occ, gx, gy, gz):

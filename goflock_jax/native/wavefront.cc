@@ -3,7 +3,11 @@
 //
 //   GoflockSweepToFixedPoint  grid_astar.sweep_to_fixed_point (wavefront slab sweeps)
 //   GoflockDescendPath        grid_astar.descend_path
+//   GoflockDescentSteps       grid_astar.descent_steps (each cell's step of the descent)
+//   GoflockDescendPathSteps   grid_astar.descend_path by those steps
 //   GoflockFirstHidden        grid_astar.line_of_sight, in order until one is hidden
+//   GoflockFirstHiddenClear   the same, walking the segments by a clearance grid (below)
+//   GoflockClearance          grid_astar.chessboard_clearance
 //   GoflockDilateCube3        depth_perception._dilate_cube3
 //   GoflockNearestVoxels      occupancy._nearest_voxels
 //   GoflockRasterize          geometry.rasterize of boxes and cylinders (no FMA: see there)
@@ -25,6 +29,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -112,6 +117,19 @@ struct Broadcast {
 // the same result as jnp.minimum / jnp.maximum for the non-NaN values that occur.
 GF_INLINE float vmin(float a, float b) { return b < a ? b : a; }
 GF_INLINE float vmax(float a, float b) { return a < b ? b : a; }
+
+// 8 floats (GCC/Clang vector extensions: AVX where the function's target has it, two SSE
+// halves otherwise); comparisons give all-ones / all-zeros lanes.
+typedef float V8f __attribute__((vector_size(32)));
+typedef int32_t V8i __attribute__((vector_size(32)));
+GF_INLINE V8f load8(const float* p) {
+  V8f v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+GF_INLINE V8f select8(V8i mask, V8f a, V8f b) {
+  return reinterpret_cast<V8f>((mask & reinterpret_cast<V8i>(a)) | (~mask & reinterpret_cast<V8i>(b)));
+}
 
 // Scratch buffers, one set per thread (two host devices run their programs on two threads).
 // Blocked cells are carried as a float "wall" (0 free, +inf blocked): where(free, v, inf) is
@@ -382,7 +400,12 @@ inline int best_neighbour(const float* d, const Grid& g, const int32_t* c, const
   return best;
 }
 
-void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_steps, int32_t* path) {
+constexpr uint8_t kStay = 26;  // a descent step's code: stay put (no strict decrease)
+
+// The descent from `start`; `steps` (optional, descent_steps of d): each cell's 26-neighbour
+// step looked up instead of chosen (the same choice, made once per cell for the whole map).
+void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_steps, int32_t* path,
+             const uint8_t* steps = nullptr) {
   static const Offsets k26 = make_offsets(-1, 1, true);
   static const Offsets k125 = make_offsets(-2, 2, false);
   int64_t linear26[26];
@@ -401,8 +424,14 @@ void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_step
       if (d_best + k125.cost[n] < kInf)
         for (int a = 0; a < 3; ++a) c[a] += k125.o[n][a];
     } else {
-      const int n = best_neighbour(d, g, c, k26, &d_best, linear26);
-      if (d_best < here)
+      int n;
+      if (steps != nullptr) {
+        n = steps[(c[0] * g.ny + c[1]) * g.nz + c[2]];
+      } else {
+        n = best_neighbour(d, g, c, k26, &d_best, linear26);
+        if (!(d_best < here)) n = kStay;
+      }
+      if (n != kStay)
         for (int a = 0; a < 3; ++a) c[a] += k26.o[n][a];
       else {  // stopped: it stays put for good (a strict decrease is needed to move)
         for (int64_t r = s; r <= n_steps; ++r) std::copy(c, c + 3, path + 3 * r);
@@ -413,8 +442,9 @@ void descend(const float* d, const Grid& g, const int32_t* start, int64_t n_step
   }
 }
 
-ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
-                       ffi::ResultBuffer<ffi::S32> path) {
+template <typename StepsBuf>
+ffi::Error descend_path_impl(ffi::Buffer<ffi::F32> dist, const StepsBuf* steps,
+                             ffi::Buffer<ffi::S32> start, ffi::ResultBuffer<ffi::S32> path) {
   Batched shape;
   if (!batched_grid(dist, &shape))
     return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
@@ -424,11 +454,94 @@ ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
   const Broadcast d_in(dist.dimensions(), 3), s_in(start.dimensions(), 1);
   if (pdims.size() < 2 || !d_in.fits(out) || !s_in.fits(out))
     return ffi::Error::InvalidArgument("dist [..., X, Y, Z], start [..., 3]: leading dims differ");
+  if (steps != nullptr) {
+    const auto sdims = steps->dimensions(), ddims = dist.dimensions();
+    if (sdims.size() != ddims.size() || !std::equal(sdims.begin(), sdims.end(), ddims.begin()))
+      return ffi::Error::InvalidArgument("descend_path: steps must have dist's shape");
+  }
   const int64_t n_steps = pdims[pdims.size() - 2] - 1;
-  for (int64_t b = 0; b < out.count; ++b)
-    descend(dist.typed_data() + d_in.index(b, out) * shape.n, g,
-            start.typed_data() + 3 * s_in.index(b, out), n_steps,
-            path->typed_data() + b * 3 * (n_steps + 1));
+  for (int64_t b = 0; b < out.count; ++b) {
+    const int64_t d_at = d_in.index(b, out) * shape.n;
+    descend(dist.typed_data() + d_at, g, start.typed_data() + 3 * s_in.index(b, out), n_steps,
+            path->typed_data() + b * 3 * (n_steps + 1),
+            steps != nullptr ? steps->typed_data() + d_at : nullptr);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error DescendPath(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::S32> start,
+                       ffi::ResultBuffer<ffi::S32> path) {
+  return descend_path_impl<ffi::Buffer<ffi::U8>>(dist, nullptr, start, path);
+}
+
+ffi::Error DescendPathSteps(ffi::Buffer<ffi::F32> dist, ffi::Buffer<ffi::U8> steps,
+                            ffi::Buffer<ffi::S32> start, ffi::ResultBuffer<ffi::S32> path) {
+  return descend_path_impl(dist, &steps, start, path);
+}
+
+// Each cell's 26-neighbour step of the descent (JAX: grid_astar.descent_steps): the neighbour
+// index n (the order of the offsets) minimising d + cost, first on ties, when its d is below
+// the cell's own, else kStay; the same float32 sums and comparisons as best_neighbour. Over a
+// copy of d padded with +inf (out-of-grid cells) a neighbour is a constant step of the flat
+// index, so each x-plane is one long vectorised run (the padding cells between its rows are
+// computed too, and dropped).
+//   Input  dist  f32[..., X, Y, Z]     Output  steps  u8[..., X, Y, Z]
+GF_CLONES void descent_steps_one(const float* d, const Grid& g, uint8_t* steps,
+                                 std::vector<float>& pad_buf, std::vector<float>& run_buf) {
+  static const Offsets k26 = make_offsets(-1, 1, true);
+  const int64_t PY = g.ny + 2, PZ = g.nz + 2, Z = g.nz;
+  constexpr int64_t kBlock = 16;  // cells of a run whose minima stay in registers: 2 vectors
+  // (the last block of a run reads up to kBlock cells past it: a margin after the padding)
+  pad_buf.assign((g.nx + 2) * PY * PZ + kBlock, kInf);
+  float* __restrict pad = pad_buf.data();
+  for (int64_t i = 0; i < g.nx; ++i)
+    for (int64_t j = 0; j < g.ny; ++j)
+      std::copy(d + (i * g.ny + j) * Z, d + (i * g.ny + j + 1) * Z,
+                pad + ((i + 1) * PY + j + 1) * PZ + 1);
+  const int64_t run = (g.ny - 1) * PZ + Z;  // cell (i, 0, 0) .. (i, Y-1, Z-1), padded
+  run_buf.resize(run + kBlock);
+  float* __restrict best = run_buf.data();  // the index, as a float (one vector type)
+  int64_t step[26];
+  for (int n = 0; n < k26.n; ++n) step[n] = (k26.o[n][0] * PY + k26.o[n][1]) * PZ + k26.o[n][2];
+  for (int64_t i = 0; i < g.nx; ++i) {
+    const float* centre = pad + ((i + 1) * PY + 1) * PZ + 1;
+    for (int64_t x0 = 0; x0 < run; x0 += kBlock) {  // two vectors of 8 cells in registers
+      const float* c0 = centre + x0;
+      V8f score[2], index[2];
+      for (int h = 0; h < 2; ++h) {
+        score[h] = load8(c0 + step[0] + 8 * h) + k26.cost[0];
+        index[h] = V8f{} + 0.0f;
+      }
+      for (int n = 1; n < k26.n; ++n) {
+        const float cost = k26.cost[n], idx = static_cast<float>(n);
+        for (int h = 0; h < 2; ++h) {
+          const V8f sc = load8(c0 + step[n] + 8 * h) + cost;
+          const V8i better = sc < score[h];
+          score[h] = select8(better, sc, score[h]);
+          index[h] = select8(better, V8f{} + idx, index[h]);
+        }
+      }
+      std::memcpy(best + x0, index, sizeof index);
+    }
+    for (int64_t j = 0; j < g.ny; ++j) {
+      uint8_t* __restrict out = steps + (i * g.ny + j) * Z;
+      const int64_t x0 = j * PZ;
+      for (int64_t k = 0; k < Z; ++k) {
+        const int n = static_cast<int>(best[x0 + k]);
+        out[k] = centre[x0 + k + step[n]] < centre[x0 + k] ? static_cast<uint8_t>(n) : kStay;
+      }
+    }
+  }
+}
+
+ffi::Error DescentSteps(ffi::Buffer<ffi::F32> dist, ffi::ResultBuffer<ffi::U8> steps) {
+  Batched shape;
+  if (!batched_grid(dist, &shape))
+    return ffi::Error::InvalidArgument("dist must be [..., X, Y, Z]");
+  thread_local std::vector<float> pad, row;
+  for (int64_t b = 0; b < shape.batch; ++b)
+    descent_steps_one(dist.typed_data() + b * shape.n, shape.g,
+                      steps->typed_data() + b * shape.n, pad, row);
   return ffi::Error::Success();
 }
 
@@ -638,11 +751,143 @@ bool los(int32_t form, const uint8_t* free, const Grid& g, const float* a, const
   return line_of_sight(free, g, a, b, skip, t, n_samples, fused);
 }
 
-// Index of the first of targets[0 .. n_test) not in line of sight of `agent`, else n_targets.
-ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
-                       ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
-                       ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test, int32_t fused,
-                       ffi::ResultBuffer<ffi::S32> first) {
+// Chessboard clearance (JAX: grid_astar.chessboard_clearance): out[c] = min(cap, the Chebyshev
+// distance in cells from c to the nearest non-free cell of the grid), 0 on non-free cells, cap
+// where the grid has none. The non-free cells dilated r times by the 3 x 3 x 3 cube are those
+// within distance r, so out[c] counts the r in 0 .. cap - 1 whose dilation misses c. Each
+// dilation is three passes of byte ORs over the whole grid (along z with masks at the rows'
+// ends, along y within each x-slab, along x), vectorised.
+//   Input  free  bool[..., X, Y, Z]     Attr  cap  int32 (1..255)
+//   Output clearance  u8[..., X, Y, Z]
+
+GF_CLONES void clearance_one(const uint8_t* free, const Grid& g, int32_t cap, uint8_t* out,
+                             std::vector<uint8_t>& buf) {
+  const int64_t Z = g.nz, SI = g.ny * Z, n = g.nx * SI;
+  buf.resize(4 * n);
+  uint8_t* __restrict occ = buf.data();
+  uint8_t* __restrict tmp = occ + n;
+  uint8_t* __restrict lo = tmp + n;  // 0xff where the cell has a z - 1 neighbour in its row
+  uint8_t* __restrict hi = lo + n;   // 0xff where it has a z + 1 neighbour
+  std::fill(lo, lo + 2 * n, 0xff);
+  for (int64_t row = 0; row < n; row += Z) lo[row] = 0, hi[row + Z - 1] = 0;
+  for (int64_t x = 0; x < n; ++x) occ[x] = free[x] ? 0 : 1, out[x] = 0;
+  for (int32_t r = 0; r < cap; ++r) {
+    if (r > 0) {
+      tmp[0] = occ[0] | (n > 1 ? occ[1] & hi[0] : 0);
+      for (int64_t x = 1; x + 1 < n; ++x)
+        tmp[x] = occ[x] | (occ[x - 1] & lo[x]) | (occ[x + 1] & hi[x]);
+      if (n > 1) tmp[n - 1] = occ[n - 1] | (occ[n - 2] & lo[n - 1]);
+      for (int64_t i = 0; i < g.nx; ++i) {
+        const uint8_t* __restrict a = tmp + i * SI;
+        uint8_t* __restrict o = occ + i * SI;
+        for (int64_t e = 0; e < SI; ++e) o[e] = a[e];
+        for (int64_t e = Z; e < SI; ++e) o[e] |= a[e - Z];
+        for (int64_t e = 0; e + Z < SI; ++e) o[e] |= a[e + Z];
+      }
+      std::copy(occ, occ + n, tmp);
+      for (int64_t i = 0; i < g.nx; ++i) {
+        uint8_t* __restrict o = occ + i * SI;
+        if (i > 0)
+          for (int64_t e = 0; e < SI; ++e) o[e] |= tmp[(i - 1) * SI + e];
+        if (i + 1 < g.nx)
+          for (int64_t e = 0; e < SI; ++e) o[e] |= tmp[(i + 1) * SI + e];
+      }
+    }
+    for (int64_t x = 0; x < n; ++x) out[x] += 1 - occ[x];
+  }
+}
+
+ffi::Error Clearance(ffi::Buffer<ffi::PRED> free, int32_t cap, ffi::ResultBuffer<ffi::U8> out) {
+  Batched shape;
+  if (!batched_grid(free, &shape))
+    return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
+  if (cap < 1 || cap > 255) return ffi::Error::InvalidArgument("clearance: cap must be 1..255");
+  const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data());
+  thread_local std::vector<uint8_t> buf;
+  for (int64_t b = 0; b < shape.batch; ++b)
+    clearance_one(fr + b * shape.n, shape.g, cap, out->typed_data() + b * shape.n, buf);
+  return ffi::Error::Success();
+}
+
+// line_of_sight walked by a clearance grid (`clear`, as Clearance computes it from `free`):
+// the same samples and the same result. A free in-grid cell c of clearance r >= 2 has every
+// cell within Chebyshev distance r - 1 free (cells outside the grid count as free anyway).
+// Each coordinate of a sample's cell is monotone in t (a product, a sum or one fused
+// multiply-add, + 0.5 and floor: all monotone; t ascending, checked by the caller), so the
+// cells of samples s .. j lie in the box spanned by those of s and j: when the cell of j is
+// within r - 1 of c, samples s .. j are free and the walk goes on from j. The jump's length is
+// only a guess (halved until its end is within reach); every step it takes is proven.
+GF_CLONES_FMA bool line_of_sight_clear(const uint8_t* free, const uint8_t* clear, const Grid& g,
+                                       const float* a, const float* b, float skip,
+                                       const float* t, int64_t n_samples, bool fused) {
+  const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+  const int64_t dims[3] = {g.nx, g.ny, g.nz};
+  // the sample (p) and its cell (c) of sample s; whether the cell is inside the grid (always
+  // inlined: a lambda of its own would be compiled without this function's target, FMA and
+  // floor becoming library calls)
+  auto sample = [&](int64_t s, float p[3], int64_t c[3]) __attribute__((always_inline)) {
+    bool inside = true;
+    for (int k = 0; k < 3; ++k) {
+      p[k] = fused ? std::fma(t[s], ab[k], a[k]) : t[s] * ab[k] + a[k];
+      c[k] = static_cast<int64_t>(std::floor(p[k] + 0.5f));
+      inside &= c[k] >= 0 && c[k] < dims[k];
+    }
+    return inside;
+  };
+  // cells moved per sample along each axis (the guess of a jump; t is near linspace(0, 1, S))
+  const float per = n_samples > 1 ? 1.0f / static_cast<float>(n_samples - 1) : 0.0f;
+  const float v[3] = {std::fabs(ab[0]) * per, std::fabs(ab[1]) * per, std::fabs(ab[2]) * per};
+  auto cheb = [](const int64_t x[3], const int64_t y[3]) __attribute__((always_inline)) {
+    return std::max({std::llabs(x[0] - y[0]), std::llabs(x[1] - y[1]), std::llabs(x[2] - y[2])});
+  };
+  int64_t s = 0;
+  while (s < n_samples && t[s] < skip) ++s;  // t ascending: every later sample is tested
+  float p[3], pj[3];
+  int64_t c[3], cj[3];
+  while (s < n_samples) {
+    if (!sample(s, p, c)) {  // outside the grid: free
+      ++s;
+      continue;
+    }
+    const int64_t at = (c[0] * g.ny + c[1]) * g.nz + c[2];
+    if (!free[at]) return false;
+    // every cell within `reach` of c is free (reach 0: c itself): guess the last sample
+    // whose cell is within it (the samples until the walk leaves the cube, less one), check it
+    const int64_t reach = static_cast<int64_t>(clear[at]) - 1;
+    float room = static_cast<float>(n_samples);
+    for (int k = 0; k < 3; ++k) {
+      const float side = ab[k] >= 0.0f ? static_cast<float>(c[k] + reach) + 0.5f - p[k]
+                                       : p[k] - (static_cast<float>(c[k] - reach) - 0.5f);
+      if (v[k] > 0.0f) room = std::min(room, side / v[k]);
+    }
+    int64_t j = std::min(s + std::max<int64_t>(0, static_cast<int64_t>(std::ceil(room)) - 1),
+                         n_samples - 1);
+    bool first_try = true;
+    while (j > s) {
+      sample(j, pj, cj);
+      if (cheb(cj, c) <= reach) break;
+      j = first_try ? j - 1 : s + (j - s) / 2;  // a guess one sample too far, else halve
+      first_try = false;
+    }
+    s = j + 1;  // samples up to j are free
+  }
+  return true;
+}
+
+bool ascending(const float* t, int64_t n) {
+  for (int64_t s = 1; s < n; ++s)
+    if (!(t[s - 1] <= t[s])) return false;
+  return true;
+}
+
+// Index of the first of targets[0 .. n_test) not in line of sight of `agent`, else n_targets;
+// with a clearance grid (`clear`, not null) the segments are walked by it (line_of_sight_clear).
+template <typename ClearBuf>
+ffi::Error first_hidden_impl(ffi::Buffer<ffi::PRED> free, const ClearBuf* clear,
+                             ffi::Buffer<ffi::F32> agent, ffi::Buffer<ffi::F32> targets,
+                             ffi::Buffer<ffi::F32> skip, ffi::Buffer<ffi::F32> t,
+                             ffi::Buffer<ffi::S32> n_test, int32_t fused,
+                             ffi::ResultBuffer<ffi::S32> first) {
   Batched shape;
   if (!batched_grid(free, &shape))
     return ffi::Error::InvalidArgument("free must be [..., X, Y, Z]");
@@ -653,26 +898,55 @@ ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
   const Broadcast t_in(t.dimensions(), 1), n_in(n_test.dimensions(), 0);
   for (const Broadcast* in : {&f_in, &a_in, &tg_in, &sk_in, &t_in, &n_in})
     if (!in->fits(out)) return ffi::Error::InvalidArgument("first_hidden: leading dims differ");
+  if (clear != nullptr) {
+    const auto cdims = clear->dimensions(), fdims = free.dimensions();
+    if (cdims.size() != fdims.size() || !std::equal(cdims.begin(), cdims.end(), fdims.begin()))
+      return ffi::Error::InvalidArgument("first_hidden: clearance must have free's shape");
+  }
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
   const int32_t form = best_form(g);
   for (int64_t b = 0; b < out.count; ++b) {
-    const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + f_in.index(b, out) * shape.n;
+    const int64_t f_at = f_in.index(b, out) * shape.n;
+    const auto* fr = reinterpret_cast<const uint8_t*>(free.typed_data()) + f_at;
     const float* ag = agent.typed_data() + 3 * a_in.index(b, out);
     const float* tg = targets.typed_data() + 3 * n_targets * tg_in.index(b, out);
     const float* sk = skip.typed_data() + n_targets * sk_in.index(b, out);
     const float* ts = t.typed_data() + n_samples * t_in.index(b, out);
+    const uint8_t* cl = nullptr;
+    if (clear != nullptr && ascending(ts, n_samples)) cl = clear->typed_data() + f_at;
     const int64_t m = std::min<int64_t>(n_test.typed_data()[n_in.index(b, out)], n_targets);
     int32_t hidden = static_cast<int32_t>(n_targets);
-    for (int64_t i = 0; i < m; ++i)
-      if (!los(form, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples, fused != 0)) {
+    for (int64_t i = 0; i < m; ++i) {
+      const bool visible =
+          cl != nullptr
+              ? line_of_sight_clear(fr, cl, g, ag, tg + 3 * i, sk[i], ts, n_samples, fused != 0)
+              : los(form, fr, g, ag, tg + 3 * i, sk[i], ts, n_samples, fused != 0);
+      if (!visible) {
         hidden = static_cast<int32_t>(i);
         break;
       }
+    }
     first->typed_data()[b] = hidden;
   }
   return ffi::Error::Success();
+}
+
+ffi::Error FirstHidden(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::F32> agent,
+                       ffi::Buffer<ffi::F32> targets, ffi::Buffer<ffi::F32> skip,
+                       ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::S32> n_test, int32_t fused,
+                       ffi::ResultBuffer<ffi::S32> first) {
+  return first_hidden_impl<ffi::Buffer<ffi::U8>>(free, nullptr, agent, targets, skip, t, n_test,
+                                                 fused, first);
+}
+
+ffi::Error FirstHiddenClear(ffi::Buffer<ffi::PRED> free, ffi::Buffer<ffi::U8> clear,
+                            ffi::Buffer<ffi::F32> agent, ffi::Buffer<ffi::F32> targets,
+                            ffi::Buffer<ffi::F32> skip, ffi::Buffer<ffi::F32> t,
+                            ffi::Buffer<ffi::S32> n_test, int32_t fused,
+                            ffi::ResultBuffer<ffi::S32> first) {
+  return first_hidden_impl(free, &clear, agent, targets, skip, t, n_test, fused, first);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -849,6 +1123,18 @@ extern "C" int32_t GoflockLineOfSightForm(int32_t form, int32_t fused, const uin
   return 0;
 }
 
+// line_of_sight_clear on its own, for the tests (ctypes): visible[i] for segment agent[i] ->
+// target[i] with skip[i], walked by the clearance grid `clear` of `free`.
+extern "C" void GoflockLineOfSightClear(int32_t fused, const uint8_t* free, const uint8_t* clear,
+                                        int64_t nx, int64_t ny, int64_t nz, const float* agent,
+                                        const float* target, const float* skip, int64_t count,
+                                        const float* t, int64_t n_samples, uint8_t* visible) {
+  const Grid g{nx, ny, nz};
+  for (int64_t i = 0; i < count; ++i)
+    visible[i] = line_of_sight_clear(free, clear, g, agent + 3 * i, target + 3 * i, skip[i], t,
+                                     n_samples, fused != 0);
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockSweepToFixedPoint, SweepToFixedPoint,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::PRED>>()
@@ -866,6 +1152,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDescendPath, DescendPath,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDescendPathSteps, DescendPathSteps,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::U8>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDescentSteps, DescentSteps,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::U8>>());
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockDilateCube3, DilateCube3,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::PRED>>());
 
@@ -879,6 +1175,24 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFirstHidden, FirstHidden,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Attr<int32_t>("fused")
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFirstHiddenClear, FirstHiddenClear,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::U8>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Attr<int32_t>("fused")
+                                  .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockClearance, Clearance,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Attr<int32_t>("cap")
+                                  .Ret<ffi::Buffer<ffi::U8>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestVoxels, NearestVoxels,
                               ffi::Ffi::Bind()
