@@ -549,7 +549,7 @@ def _project_to_segment(q, a, ab, len2):
 
 
 def segment_obstacle_closest(
-    world: World, a, b, n_samples: int = 32, n_refine: int = 4
+    world: World, a, b, n_samples: int = 32, n_refine: int = 4, kernels: str = "xla"
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(w3, w4, distance) for the segment a→b (the paper's virtual agents).
 
@@ -558,7 +558,9 @@ def segment_obstacle_closest(
     the segment enters an obstacle; then w3 is the surface point of the primitive entered deepest).
     Method: ``n_samples`` uniform samples (static), the one of least signed distance is refined by
     ``n_refine`` alternating projections (nearest obstacle point, back onto the segment), which
-    never increase the distance outside obstacles. Degenerate a == b gives w4 = a.
+    never increase the distance outside obstacles. Degenerate a == b gives w4 = a. Where
+    ``kernels`` resolves to native and `_native_geometry` holds, the samples' distances come
+    from `native.nearest_sample` (the same bits).
     """
     a = jnp.asarray(a, jnp.float32)
     b = jnp.asarray(b, jnp.float32)
@@ -566,15 +568,19 @@ def segment_obstacle_closest(
     len2 = jnp.dot(ab, ab)
     ts = jnp.linspace(0.0, 1.0, max(int(n_samples), 2), dtype=jnp.float32)
     samples = a + ts[:, None] * ab
-    sds = jax.vmap(lambda s: signed_distance(world, s))(samples)
-    s0 = samples[jnp.argmin(sds)]
+    if _native_geometry(world, kernels):
+        nearest, least = native.nearest_sample(samples, *_native_primitives(world), FAR)
+    else:
+        sds = jax.vmap(lambda s: signed_distance(world, s))(samples)
+        nearest, least = jnp.argmin(sds), jnp.min(sds)
+    s0 = samples[nearest]
 
     def refine(_, s):
         w3, _ = nearest_obstacle_point(world, s)
         return _project_to_segment(w3, a, ab, len2)
 
     s = jax.lax.fori_loop(0, n_refine, refine, s0)
-    s = jnp.where(signed_distance(world, s) <= jnp.min(sds), s, s0)
+    s = jnp.where(signed_distance(world, s) <= least, s, s0)
     w3, _ = nearest_obstacle_point(world, s)
     w4 = _project_to_segment(w3, a, ab, len2)
     return w3, w4, signed_distance(world, w4)
@@ -601,8 +607,8 @@ def rasterize(
     ``inflate`` could differ), a few candidates per cell instead of every primitive (faster
     where `index_pays`). Without an index, in a world without ellipsoid slots, the native
     kernel runs where ``kernels`` resolves to it, the component-wise formulas are in use and
-    XLA's code rounds every product (`_native_rasterizes`): the same bits."""
-    if index is None and world.capacity[2] == 0 and _native_rasterizes(kernels):
+    XLA's code rounds every product (`_native_geometry`): the same bits."""
+    if index is None and _native_geometry(world, kernels):
         return _rasterize_native(world, origin, cell, shape, inflate)
     per_index_cell = _cells_per_index_cell(cell)
     if index is not None and per_index_cell is not None:
@@ -624,29 +630,41 @@ def rasterize(
     return jax.lax.map(slab, jnp.arange(nx, dtype=jnp.float32))
 
 
-def _native_rasterizes(kernels: str) -> bool:
-    """The native kernel computes the component-wise formulas (`FLAT_PRIMITIVES`), rounding
-    every product."""
-    return FLAT_PRIMITIVES and native.use_native(kernels) and not native.xla_fuses_multiply_add()
+def _native_geometry(world: World, kernels: str) -> bool:
+    """Whether the native kernels compute this world's distances (`_rasterize_native`, the
+    nearest sample of `segment_obstacle_closest`): boxes and cylinders only, the component-wise
+    formulas (`FLAT_PRIMITIVES`), and XLA's code rounding every product, as the kernels do."""
+    return (
+        world.capacity[2] == 0
+        and FLAT_PRIMITIVES
+        and native.use_native(kernels)
+        and not native.xla_fuses_multiply_add()
+    )
 
 
-def _rasterize_native(world: World, origin, cell, shape, inflate) -> jax.Array:
-    """`rasterize` of boxes and cylinders by `native.rasterize`, its per-primitive constants
-    computed here as `_box` and `_cylinder` compute them (cos and sin by XLA)."""
-    h = 0.5 * world.box_size
+def _native_primitives(world: World):
+    """The world's boxes and cylinders packed for the native kernels, their per-primitive
+    constants computed as `_box` and `_cylinder` compute them (cos and sin by XLA):
+    (box f32[..., NB, 8] centre, cos, sin, half size; box_mask; cyl f32[..., NC, 5] centre xy,
+    radius, z centre, half height; cyl_mask)."""
     yaw = world.box_yaw
     box = jnp.concatenate(
-        [world.box_center, jnp.cos(yaw)[..., None], jnp.sin(yaw)[..., None], h], -1
-    )
+        [world.box_center, jnp.cos(yaw)[..., None], jnp.sin(yaw)[..., None],
+         0.5 * world.box_size], -1,
+    )  # fmt: skip
     z0, z1 = world.cyl_z[..., 0], world.cyl_z[..., 1]
     cyl = jnp.concatenate(
         [world.cyl_center, world.cyl_radius[..., None],
          jnp.stack([0.5 * (z0 + z1), 0.5 * (z1 - z0)], -1)], -1,
     )  # fmt: skip
+    return box, world.box_mask, cyl, world.cyl_mask
+
+
+def _rasterize_native(world: World, origin, cell, shape, inflate) -> jax.Array:
+    """`rasterize` of boxes and cylinders by `native.rasterize`."""
+    box, box_mask, cyl, cyl_mask = _native_primitives(world)
     origin = jnp.asarray(origin, jnp.float32)
-    return native.rasterize(
-        origin, box, world.box_mask, cyl, world.cyl_mask, cell, inflate, shape, FAR
-    )
+    return native.rasterize(origin, box, box_mask, cyl, cyl_mask, cell, inflate, shape, FAR)
 
 
 def _cells_per_index_cell(cell) -> int | None:

@@ -95,7 +95,9 @@ def known_percept(cfg: Config, world: World, known: KnownMap, p_i: jax.Array) ->
         plan.goal_visible, world.goal, grid_astar.cell_to_world(plan.w1_cell, known.origin, cell)
     )
     w2, _ = geometry.nearest_obstacle_point(world, p_i)
-    w3, w4, _ = geometry.segment_obstacle_closest(world, p_i, w1, cfg.planner.segment_samples)
+    w3, w4, _ = geometry.segment_obstacle_closest(
+        world, p_i, w1, cfg.planner.segment_samples, kernels=cfg.kernels
+    )
     percept = Percept(w1=w1, w2=w2, w3=w3, w4=w4, goal_visible=plan.goal_visible)
     return jax.lax.stop_gradient(percept)
 

@@ -5,6 +5,7 @@ import itertools
 import os
 import subprocess
 import sys
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -541,3 +542,51 @@ def test_rasterize_equals_jax_including_the_threshold(monkeypatch):
     monkeypatch.setattr(geometry, "FLAT_PRIMITIVES", False)
     assert "goflock_rasterize" not in raster("native").lower(batch, jnp.asarray(inflate)).as_text()
     assert 0 < int(np.asarray(want).sum()) < want.size
+
+
+def test_nearest_sample_of_a_segment_equals_jax():
+    """The sample of a segment nearest the obstacles (native: primitives visited nearest first,
+    the rest skipped by a bound) against `geometry.signed_distance` at every sample in JAX,
+    argmin and min, and `segment_obstacle_closest` whole against its pure-JAX path, bit for
+    bit: random worlds with yawed boxes, cylinders and padding (one of padding only), segments
+    near and far, through obstacles and degenerate (all samples equal: the first), vmapped."""
+    from goflock_jax import geometry
+    from goflock_jax import world as world_lib
+
+    if native.xla_fuses_multiply_add():
+        pytest.skip("XLA's code fuses multiply-adds here: the samples' distances run in JAX")
+    rng = np.random.default_rng(8)
+    n_worlds, n_seg = 8, 64
+    counts = [(0, 0), (8, 8), (8, 0), (0, 8)] + [tuple(rng.integers(0, 9, 2)) for _ in range(4)]
+    worlds = world_lib.stack_worlds([_boxes_and_cylinders(rng, int(b), int(c)) for b, c in counts])
+    worlds = world_lib.fit_capacity(worlds, drop_unused=True)  # no ellipsoid slot: native
+    a = rng.uniform([0, -8, 0], [24, 8, 6], (n_worlds, n_seg, 3)).astype(np.float32)
+    length = rng.choice([0.0, 0.5, 3.0, 30.0], (n_worlds, n_seg, 1))
+    b = (a + rng.normal(size=a.shape) * length).astype(np.float32)
+    for n_samples in (32, 7):
+        ts = jnp.linspace(0.0, 1.0, n_samples, dtype=jnp.float32)
+
+        def both(w, a, b, ts=ts):
+            samples = a + ts[:, None] * (b - a)
+            sds = jax.vmap(lambda s: geometry.signed_distance(w, s))(samples)
+            box, box_mask, cyl, cyl_mask = geometry._native_primitives(w)
+            got = native.nearest_sample(samples, box, box_mask, cyl, cyl_mask, geometry.FAR)
+            return got, (jnp.argmin(sds).astype(jnp.int32), jnp.min(sds))
+
+        per_world = jax.vmap(both, (None, 0, 0))
+        got, want = jax.jit(jax.vmap(per_world))(worlds, jnp.asarray(a), jnp.asarray(b))
+        assert np.array_equal(np.asarray(got[0]), np.asarray(want[0]))
+        assert np.array_equal(np.asarray(got[1]), np.asarray(want[1]))
+        least = np.asarray(want[1])
+        assert np.any(least < 0) and np.any(least > 1) and np.any(least == geometry.FAR)
+        assert np.all(np.asarray(got[0])[length[..., 0] == 0] == 0)  # ties: the first
+
+    def closest(kernels):
+        seg = partial(geometry.segment_obstacle_closest, n_samples=32, kernels=kernels)
+        return jax.jit(jax.vmap(jax.vmap(seg, (None, 0, 0)), (0, 0, 0)))
+
+    want = closest("xla")(worlds, jnp.asarray(a), jnp.asarray(b))
+    got = closest("native")(worlds, jnp.asarray(a), jnp.asarray(b))
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(got, want, strict=True))
+    hlo = closest("native").lower(worlds, jnp.asarray(a), jnp.asarray(b)).as_text()
+    assert "goflock_nearest_sample" in hlo

@@ -64,8 +64,14 @@ TARGETS = {
     "goflock_clearance": "GoflockClearance",
     "goflock_nearest_voxels": "GoflockNearestVoxels",
     "goflock_rasterize": "GoflockRasterize",
+    "goflock_nearest_sample": "GoflockNearestSample",
 }
-FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-w")
+# -fno-trapping-math lets conditional float selects vectorise (it changes no value; the
+# contraction of products into FMAs, which would, stays off)
+FLAGS = (
+    "-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-shared",
+    "-fPIC", "-w",
+)  # fmt: skip
 DEFAULT_TIMEOUT_S = 300.0
 _FALLBACK = "the planner runs in pure JAX (same results, slower)"
 
@@ -514,3 +520,37 @@ def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape, far:
         far=np.float32(far),
         tiny=np.float32(TINY),
     )
+
+
+def nearest_sample(points, box, box_valid, cyl, cyl_valid, far: float):
+    """Native twin of ``d = vmap(geometry.signed_distance)(points); (argmin(d), min(d))`` for
+    ``points`` f32[..., S, 3] in a world of boxes and cylinders (packed as for
+    :func:`rasterize`; their leading dims broadcast against the points'), for programs whose
+    XLA code does not fuse multiply-adds (as :func:`rasterize`). Fast where the points are
+    samples of a segment: the primitives are visited nearest the segment first, and those that
+    cannot be nearer than the least distance found are skipped. Returns (index int32[...],
+    distance f32[...])."""
+    points, box, cyl = _constant(points, box, cyl)
+    box_valid, cyl_valid = jnp.asarray(box_valid, bool), jnp.asarray(cyl_valid, bool)
+    if (
+        points.ndim < 2
+        or points.shape[-1] != 3
+        or points.shape[-2] < 1
+        or box.shape[-1:] != (8,)
+        or cyl.shape[-1:] != (5,)
+        or box_valid.shape != box.shape[:-1]
+        or cyl_valid.shape != cyl.shape[:-1]
+    ):
+        raise ValueError(
+            f"nearest_sample: points [..., S >= 1, 3], box [..., NB, 8], box_valid [..., NB], "
+            f"cyl [..., NC, 5], cyl_valid [..., NC], got {points.shape}, {box.shape}, "
+            f"{box_valid.shape}, {cyl.shape}, {cyl_valid.shape}"
+        )  # fmt: skip
+    _require()
+    batch = points.shape[:-2]
+    call = jax.ffi.ffi_call(
+        "goflock_nearest_sample",
+        (jax.ShapeDtypeStruct(batch, jnp.int32), jax.ShapeDtypeStruct(batch, jnp.float32)),
+        vmap_method=_SHARED,
+    )
+    return call(points, box, box_valid, cyl, cyl_valid, far=np.float32(far), tiny=np.float32(TINY))

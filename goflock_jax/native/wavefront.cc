@@ -11,6 +11,7 @@
 //   GoflockDilateCube3        depth_perception._dilate_cube3
 //   GoflockNearestVoxels      occupancy._nearest_voxels
 //   GoflockRasterize          geometry.rasterize of boxes and cylinders (no FMA: see there)
+//   GoflockNearestSample      the sample of a segment nearest the obstacles (idem)
 //
 // Leading dims of every input are a batch (vmap), each element handled on its own (the path
 // descent and line of sight broadcast inputs that the vmap does not batch: see Broadcast). XLA's CPU
@@ -1013,7 +1014,12 @@ ffi::Error NearestVoxels(ffi::Buffer<ffi::PRED> occ, ffi::Buffer<ffi::F32> gx,
 //           tiny  f32 (numerics.TINY: |x|^2 at or below which |x| is 0)
 //   Output  occupied  bool[..., X, Y, Z]
 
-GF_INLINE float norm_sq_rooted(float sq, float tiny) { return sq > tiny ? std::sqrt(sq) : 0.0f; }
+// (the root of a safe value, then a select: no branch, so loops of it vectorise)
+GF_INLINE float norm_sq_rooted(float sq, float tiny) {
+  const bool nonzero = sq > tiny;
+  const float root = std::sqrt(nonzero ? sq : 1.0f);
+  return nonzero ? root : 0.0f;
+}
 
 // A cell is occupied when some primitive's distance is < inflate (the same cells as the least
 // distance < inflate). A primitive outside a row's (i, j) column in xy (e01 > 0 for a box,
@@ -1102,6 +1108,154 @@ ffi::Error Rasterize(ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> box,
                   cyl.typed_data() + 5 * nc * b, cv + nc * b, nc, ci[0], ci[1], far, tiny,
                   shape.g, out + shape.n * b, pz);
   }
+  return ffi::Error::Success();
+}
+
+// The point nearest the obstacles (JAX: geometry.signed_distance at each point, then argmin and
+// min, as segment_obstacle_closest takes its start): the first point of least signed distance
+// and that distance, over the valid boxes and cylinders (FAR where a padding slot exists), with
+// the float32 operations of geometry._box and geometry._cylinder, each product rounded (as
+// Rasterize). Each primitive has a lower bound of its distance over all the points:
+// |centre - segment| - the radius of its bounding sphere - the points' largest distance from the
+// segment of the first and last point - a margin far above float32 round-off. A primitive whose
+// bound is >= the least distance found so far is farther than that from every point, so it
+// cannot change the least distance or which points attain it: it is skipped. The primitive of
+// least bound is visited first (a small least distance early skips the most), then the rest.
+//   Inputs  points  f32[..., S, 3]     box, box_valid, cyl, cyl_valid as Rasterize's
+//   Attrs   far, tiny as Rasterize's
+//   Outputs index  s32[...]            distance  f32[...]
+
+GF_INLINE float box_distance(float px, float py, float pz, const float* q, float tiny) {
+  const float d0 = px - q[0], d1 = py - q[1], d2 = pz - q[2];
+  const float q0 = q[3] * d0 + q[4] * d1;
+  const float q1 = (-q[4]) * d0 + q[3] * d1;
+  const float e0 = std::fabs(q0) - q[5], e1 = std::fabs(q1) - q[6], e2 = std::fabs(d2) - q[7];
+  const float m0 = vmax(e0, 0.0f), m1 = vmax(e1, 0.0f), m2 = vmax(e2, 0.0f);
+  return norm_sq_rooted(m0 * m0 + m1 * m1 + m2 * m2, tiny) + vmin(vmax(vmax(e0, e1), e2), 0.0f);
+}
+
+GF_INLINE float cylinder_distance(float px, float py, float pz, const float* q, float tiny) {
+  const float dx = px - q[0], dy = py - q[1];
+  const float er = norm_sq_rooted(dx * dx + dy * dy, tiny) - q[2];
+  const float ez = std::fabs(pz - q[3]) - q[4];
+  const float mr = vmax(er, 0.0f), mz = vmax(ez, 0.0f);
+  return norm_sq_rooted(mr * mr + mz * mz, tiny) + vmin(vmax(er, ez), 0.0f);
+}
+
+// Distance from c to the segment a + u ab, u in [0, 1] (inv_len2 = 1 / |ab|^2, 0 for a point;
+// float: an ingredient of a bound with a margin far above its round-off).
+GF_INLINE float segment_distance(const float* c, const float* a, const float* ab, float inv_len2) {
+  const float dot = (c[0] - a[0]) * ab[0] + (c[1] - a[1]) * ab[1] + (c[2] - a[2]) * ab[2];
+  const float u = std::clamp(dot * inv_len2, 0.0f, 1.0f);
+  const float x = c[0] - (a[0] + u * ab[0]), y = c[1] - (a[1] + u * ab[1]),
+              z = c[2] - (a[2] + u * ab[2]);
+  return std::sqrt(x * x + y * y + z * z);
+}
+
+struct Candidate {
+  float bound;
+  int32_t index;  // >= 0: box, < 0: cylinder ~index
+};
+
+GF_CLONES void nearest_sample_one(const float* pts, int64_t n, const float* box,
+                                    const uint8_t* box_valid, int64_t nb, const float* cyl,
+                                    const uint8_t* cyl_valid, int64_t nc, float far, float tiny,
+                                    int32_t* index, float* distance, std::vector<float>& xyz,
+                                    std::vector<Candidate>& order) {
+  xyz.resize(4 * n);
+  float* __restrict x = xyz.data();
+  float* __restrict y = x + n;
+  float* __restrict z = y + n;
+  float scale = 1.0f;  // the largest magnitude of the coordinates involved (for the margin)
+  for (int64_t i = 0; i < n; ++i) {
+    x[i] = pts[3 * i], y[i] = pts[3 * i + 1], z[i] = pts[3 * i + 2];
+    scale = std::max({scale, std::fabs(x[i]), std::fabs(y[i]), std::fabs(z[i])});
+  }
+  const float* a = pts;
+  const float* b = pts + 3 * (n - 1);
+  const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+  const float len2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+  const float inv_len2 = len2 > 0.0f ? 1.0f / len2 : 0.0f;
+  float spread = 0.0f;  // the points' largest distance from the segment a -> b
+  for (int64_t i = 1; i + 1 < n; ++i)
+    spread = std::max(spread, segment_distance(pts + 3 * i, a, ab, inv_len2));
+  bool padded = false;
+  order.clear();
+  for (int64_t m = 0; m < nb; ++m) {
+    if (!box_valid[m]) {
+      padded = true;
+      continue;
+    }
+    const float* q = box + 8 * m;
+    const float radius = std::sqrt(q[5] * q[5] + q[6] * q[6] + q[7] * q[7]);
+    scale = std::max({scale, std::fabs(q[0]), std::fabs(q[1]), std::fabs(q[2]), radius});
+    order.push_back({segment_distance(q, a, ab, inv_len2) - radius, static_cast<int32_t>(m)});
+  }
+  for (int64_t m = 0; m < nc; ++m) {
+    if (!cyl_valid[m]) {
+      padded = true;
+      continue;
+    }
+    const float* q = cyl + 5 * m;
+    const float centre[3] = {q[0], q[1], q[3]};
+    const float radius = std::sqrt(q[2] * q[2] + q[4] * q[4]);
+    scale = std::max({scale, std::fabs(q[0]), std::fabs(q[1]), std::fabs(q[3]), radius});
+    order.push_back({segment_distance(centre, a, ab, inv_len2) - radius, ~static_cast<int32_t>(m)});
+  }
+  // float32 round-off of a distance over coordinates of this size is ~1e-6 scale
+  const float margin = spread + 1e-4f * scale;
+  float* __restrict least = x + 3 * n;  // per point, over the primitives visited
+  const float start = padded ? far : kInf;
+  for (int64_t i = 0; i < n; ++i) least[i] = start;
+  float best = start;  // the least of least
+  auto visit = [&](const Candidate& cand) __attribute__((always_inline)) {
+    if (cand.index >= 0) {
+      const float* q = box + 8 * cand.index;
+      for (int64_t i = 0; i < n; ++i)
+        least[i] = vmin(least[i], box_distance(x[i], y[i], z[i], q, tiny));
+    } else {
+      const float* q = cyl + 5 * ~cand.index;
+      for (int64_t i = 0; i < n; ++i)
+        least[i] = vmin(least[i], cylinder_distance(x[i], y[i], z[i], q, tiny));
+    }
+    for (int64_t i = 0; i < n; ++i) best = vmin(best, least[i]);
+  };
+  // the least bound first, then the rest in order, each unless its bound rules it out
+  size_t nearest = 0;
+  for (size_t c = 1; c < order.size(); ++c)
+    if (order[c].bound < order[nearest].bound) nearest = c;
+  for (size_t c = 0; c < order.size(); ++c) {
+    const size_t at = c == 0 ? nearest : (c == nearest ? 0 : c);
+    if (order[at].bound - margin < best) visit(order[at]);
+  }
+  int32_t first = 0;  // the first point at the least distance (jnp.argmin)
+  while (least[first] != best) ++first;
+  *index = first;
+  *distance = best;
+}
+
+ffi::Error NearestSample(ffi::Buffer<ffi::F32> points, ffi::Buffer<ffi::F32> box,
+                         ffi::Buffer<ffi::PRED> box_valid, ffi::Buffer<ffi::F32> cyl,
+                         ffi::Buffer<ffi::PRED> cyl_valid, float far, float tiny,
+                         ffi::ResultBuffer<ffi::S32> index, ffi::ResultBuffer<ffi::F32> distance) {
+  const Broadcast out(distance->dimensions(), 0);
+  const Broadcast p_in(points.dimensions(), 2), b_in(box.dimensions(), 2),
+      bv_in(box_valid.dimensions(), 1), c_in(cyl.dimensions(), 2), cv_in(cyl_valid.dimensions(), 1);
+  for (const Broadcast* in : {&p_in, &b_in, &bv_in, &c_in, &cv_in})
+    if (!in->fits(out)) return ffi::Error::InvalidArgument("nearest_sample: leading dims differ");
+  const auto pd = points.dimensions(), bd = box.dimensions(), cd = cyl.dimensions();
+  const int64_t n = pd[pd.size() - 2], nb = bd[bd.size() - 2], nc = cd[cd.size() - 2];
+  if (n < 1) return ffi::Error::InvalidArgument("nearest_sample: no points");
+  thread_local std::vector<float> xyz;
+  thread_local std::vector<Candidate> order;
+  const auto* bv = reinterpret_cast<const uint8_t*>(box_valid.typed_data());
+  const auto* cv = reinterpret_cast<const uint8_t*>(cyl_valid.typed_data());
+  for (int64_t e = 0; e < out.count; ++e)
+    nearest_sample_one(points.typed_data() + 3 * n * p_in.index(e, out), n,
+                       box.typed_data() + 8 * nb * b_in.index(e, out), bv + nb * bv_in.index(e, out),
+                       nb, cyl.typed_data() + 5 * nc * c_in.index(e, out),
+                       cv + nc * cv_in.index(e, out), nc, far, tiny, index->typed_data() + e,
+                       distance->typed_data() + e, xyz, order);
   return ffi::Error::Success();
 }
 
@@ -1202,6 +1356,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestVoxels, NearestVoxels,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockNearestSample, NearestSample,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Attr<float>("far")
+                                  .Attr<float>("tiny")
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockRasterize, Rasterize,
                               ffi::Ffi::Bind()
