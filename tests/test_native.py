@@ -260,6 +260,22 @@ def test_bad_shapes_raise_before_the_call():
     with pytest.raises(ValueError, match="terms"):
         native.nearest_voxels(jnp.ones((4, 4, 4), bool), jnp.zeros((4, 3)), jnp.zeros((4, 3)),
                               jnp.zeros((3, 3)))  # fmt: skip
+    grid = jnp.ones((4, 4, 4), bool)
+    with pytest.raises(ValueError, match="cap must be in 1..255"):
+        native.clearance(grid, 0)
+    with pytest.raises(ValueError, match="cap must be in 1..255"):
+        grid_astar.chessboard_clearance(grid, 256, kernels="xla")
+    with pytest.raises(ValueError, match="clearance must be uint8"):
+        native.first_hidden(grid, jnp.zeros(3), jnp.zeros((5, 3)), jnp.zeros(5),
+                            jnp.linspace(0, 1, 9), 5, jnp.zeros((4, 4, 4), jnp.int32))  # fmt: skip
+    with pytest.raises(ValueError, match="steps must be uint8"):
+        native.descend_path(jnp.zeros((4, 4, 4)), jnp.zeros((3,), jnp.int32), 3,
+                            jnp.zeros((4, 4, 3), jnp.uint8))  # fmt: skip
+    with pytest.raises(ValueError, match="descent_steps: dist"):
+        native.descent_steps(jnp.zeros((4, 4)))
+    with pytest.raises(ValueError, match="nearest_sample: points"):
+        native.nearest_sample(jnp.zeros((0, 3)), jnp.zeros((2, 8)), jnp.ones(2, bool),
+                              jnp.zeros((1, 5)), jnp.ones(1, bool), 1e6)  # fmt: skip
 
 
 def test_builds_from_nothing_and_can_be_turned_off(tmp_path):

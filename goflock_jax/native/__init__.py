@@ -476,6 +476,16 @@ def nearest_voxels(occ, gx, gy, gz):
     return call(occ, gx, gy, gz)
 
 
+def _packed_primitives(box, box_valid, cyl, cyl_valid) -> bool:
+    """Boxes [..., NB, 8] and cylinders [..., NC, 5] packed for the kernels, with their masks."""
+    return (
+        box.shape[-1:] == (8,)
+        and cyl.shape[-1:] == (5,)
+        and box_valid.shape == box.shape[:-1]
+        and cyl_valid.shape == cyl.shape[:-1]
+    )
+
+
 def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape, far: float):
     """Native twin of ``geometry.rasterize`` over every primitive of a world of boxes and
     cylinders, for programs whose XLA code does not fuse multiply-adds (the kernel rounds every
@@ -490,11 +500,8 @@ def rasterize(origin, box, box_valid, cyl, cyl_valid, cell, inflate, shape, far:
     if (
         origin.shape[-1:] != (3,)
         or box.shape[:-2] != batch
-        or box.shape[-1:] != (8,)
         or cyl.shape[:-2] != batch
-        or cyl.shape[-1:] != (5,)
-        or box_valid.shape != box.shape[:-1]
-        or cyl_valid.shape != cyl.shape[:-1]
+        or not _packed_primitives(box, box_valid, cyl, cyl_valid)
     ):
         raise ValueError(
             f"rasterize: origin [..., 3], box [..., NB, 8], box_valid [..., NB], cyl [..., NC, 5], "
@@ -536,10 +543,7 @@ def nearest_sample(points, box, box_valid, cyl, cyl_valid, far: float):
         points.ndim < 2
         or points.shape[-1] != 3
         or points.shape[-2] < 1
-        or box.shape[-1:] != (8,)
-        or cyl.shape[-1:] != (5,)
-        or box_valid.shape != box.shape[:-1]
-        or cyl_valid.shape != cyl.shape[:-1]
+        or not _packed_primitives(box, box_valid, cyl, cyl_valid)
     ):
         raise ValueError(
             f"nearest_sample: points [..., S >= 1, 3], box [..., NB, 8], box_valid [..., NB], "
