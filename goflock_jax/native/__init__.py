@@ -271,6 +271,16 @@ def sweep_to_fixed_point(free, seed, init, max_rounds: int, check_init):
     )
 
 
+def _grid_kernel(target: str, what: str, grid, dtype, **attrs):
+    """A kernel from a grid [..., X, Y, Z] (leading dims a batch) to one of the same shape and
+    ``dtype``; ``what`` names the input in the error raised for a wrong rank."""
+    if grid.ndim < 3:
+        raise ValueError(f"{what} must be [..., X, Y, Z], got {grid.shape}")
+    _require()
+    out = jax.ShapeDtypeStruct(grid.shape, dtype)
+    return jax.ffi.ffi_call(target, out, vmap_method="broadcast_all")(grid, **attrs)
+
+
 def descend_path(dist, start, n_steps: int, steps=None):
     """Native twin of ``grid_astar.descend_path`` (same contract and results): dist
     f32[...,X,Y,Z], start int32[...,3] -> path int32[...,n_steps+1,3]. ``steps`` (optional)
@@ -302,28 +312,14 @@ def descent_steps(dist):
     """Native twin of ``grid_astar.descent_steps``: uint8[..., X, Y, Z], each cell's step of
     the descent down dist f32[..., X, Y, Z] (leading dims a batch)."""
     (dist,) = _constant(dist)
-    if dist.ndim < 3:
-        raise ValueError(f"descent_steps: dist must be [..., X, Y, Z], got {dist.shape}")
-    _require()
-    call = jax.ffi.ffi_call(
-        "goflock_descent_steps", jax.ShapeDtypeStruct(dist.shape, jnp.uint8),
-        vmap_method="broadcast_all",
-    )  # fmt: skip
-    return call(dist)
+    return _grid_kernel("goflock_descent_steps", "descent_steps: dist", dist, jnp.uint8)
 
 
 def dilate_cube3(occ):
     """Native twin of ``depth_perception._dilate_cube3``: bool[...,X,Y,Z] dilated by the
     3 x 3 x 3 cube (outside the grid False)."""
     occ = jnp.asarray(occ, bool)
-    if occ.ndim < 3:
-        raise ValueError(f"dilate_cube3: occ must be [..., X, Y, Z], got {occ.shape}")
-    _require()
-    call = jax.ffi.ffi_call(
-        "goflock_dilate_cube3", jax.ShapeDtypeStruct(occ.shape, jnp.bool_),
-        vmap_method="broadcast_all",
-    )  # fmt: skip
-    return call(occ)
+    return _grid_kernel("goflock_dilate_cube3", "dilate_cube3: occ", occ, jnp.bool_)
 
 
 def first_hidden(free, agent, targets, skip, t, n_test, clearance=None):
@@ -362,17 +358,10 @@ def clearance(free, cap: int = CLEARANCE_CAP):
     """Native twin of ``grid_astar.chessboard_clearance``: uint8[..., X, Y, Z], per cell the
     Chebyshev distance in cells to the nearest non-free cell, at most ``cap`` (1..255), 0 on
     non-free cells. free bool[..., X, Y, Z]; leading dims are a batch."""
-    free = jnp.asarray(free, bool)
-    if free.ndim < 3:
-        raise ValueError(f"clearance: free must be [..., X, Y, Z], got {free.shape}")
     if not 1 <= int(cap) <= 255:
         raise ValueError(f"clearance: cap must be in 1..255, got {cap}")
-    _require()
-    call = jax.ffi.ffi_call(
-        "goflock_clearance", jax.ShapeDtypeStruct(free.shape, jnp.uint8),
-        vmap_method="broadcast_all",
-    )  # fmt: skip
-    return call(free, cap=np.int32(cap))
+    free = jnp.asarray(free, bool)
+    return _grid_kernel("goflock_clearance", "clearance: free", free, jnp.uint8, cap=np.int32(cap))
 
 
 _fuses: bool | None = None

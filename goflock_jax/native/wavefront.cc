@@ -102,6 +102,14 @@ struct Broadcast {
   }
 };
 
+// Whether two buffers have the same dimensions (a grid that goes with another, e.g. its
+// clearance or descent steps).
+template <typename A, typename B>
+bool same_dims(const A& a, const B& b) {
+  const auto da = a.dimensions(), db = b.dimensions();
+  return da.size() == db.size() && std::equal(da.begin(), da.end(), db.begin());
+}
+
 #define GF_INLINE inline __attribute__((always_inline))
 // Several instruction sets in one library (the loader picks the best one): only where the
 // loader passes GOFLOCK_TARGET_CLONES (x86-64 ELF; elsewhere GCC/Clang reject the attribute).
@@ -455,11 +463,8 @@ ffi::Error descend_path_impl(ffi::Buffer<ffi::F32> dist, const StepsBuf* steps,
   const Broadcast d_in(dist.dimensions(), 3), s_in(start.dimensions(), 1);
   if (pdims.size() < 2 || !d_in.fits(out) || !s_in.fits(out))
     return ffi::Error::InvalidArgument("dist [..., X, Y, Z], start [..., 3]: leading dims differ");
-  if (steps != nullptr) {
-    const auto sdims = steps->dimensions(), ddims = dist.dimensions();
-    if (sdims.size() != ddims.size() || !std::equal(sdims.begin(), sdims.end(), ddims.begin()))
-      return ffi::Error::InvalidArgument("descend_path: steps must have dist's shape");
-  }
+  if (steps != nullptr && !same_dims(*steps, dist))
+    return ffi::Error::InvalidArgument("descend_path: steps must have dist's shape");
   const int64_t n_steps = pdims[pdims.size() - 2] - 1;
   for (int64_t b = 0; b < out.count; ++b) {
     const int64_t d_at = d_in.index(b, out) * shape.n;
@@ -603,6 +608,19 @@ ffi::Error DilateCube3(ffi::Buffer<ffi::PRED> occ, ffi::ResultBuffer<ffi::PRED> 
 // rounded to its nearest cell floor(p + 0.5); cells outside the grid and samples with
 // t < skip count as free.
 
+// Sample a + t ab (p) and its cell floor(p + 0.5) (c); whether the cell is inside the grid.
+// Always inlined, so it takes the instruction set of the line-of-sight form that calls it.
+GF_INLINE bool sample_cell(const float* a, const float* ab, float t, bool fused,
+                           const int64_t dims[3], float p[3], int64_t c[3]) {
+  bool inside = true;
+  for (int k = 0; k < 3; ++k) {
+    p[k] = fused ? std::fma(t, ab[k], a[k]) : t * ab[k] + a[k];
+    c[k] = static_cast<int64_t>(std::floor(p[k] + 0.5f));
+    inside &= c[k] >= 0 && c[k] < dims[k];
+  }
+  return inside;
+}
+
 GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float* a,
                                  const float* b, float skip, const float* t, int64_t n_samples,
                                  bool fused) {
@@ -610,14 +628,10 @@ GF_CLONES_FMA bool line_of_sight(const uint8_t* free, const Grid& g, const float
   const int64_t dims[3] = {g.nx, g.ny, g.nz};
   for (int64_t s = 0; s < n_samples; ++s) {
     if (t[s] < skip) continue;
+    float p[3];
     int64_t c[3];
-    bool inside = true;
-    for (int k = 0; k < 3; ++k) {
-      const float p = fused ? std::fma(t[s], ab[k], a[k]) : t[s] * ab[k] + a[k];
-      c[k] = static_cast<int64_t>(std::floor(p + 0.5f));
-      inside &= c[k] >= 0 && c[k] < dims[k];
-    }
-    if (inside && !free[(c[0] * g.ny + c[1]) * g.nz + c[2]]) return false;
+    if (sample_cell(a, ab, t[s], fused, dims, p, c) && !free[(c[0] * g.ny + c[1]) * g.nz + c[2]])
+      return false;
   }
   return true;
 }
@@ -811,30 +825,18 @@ ffi::Error Clearance(ffi::Buffer<ffi::PRED> free, int32_t cap, ffi::ResultBuffer
 }
 
 // line_of_sight walked by a clearance grid (`clear`, as Clearance computes it from `free`):
-// the same samples and the same result. A free in-grid cell c of clearance r >= 2 has every
-// cell within Chebyshev distance r - 1 free (cells outside the grid count as free anyway).
-// Each coordinate of a sample's cell is monotone in t (a product, a sum or one fused
-// multiply-add, + 0.5 and floor: all monotone; t ascending, checked by the caller), so the
-// cells of samples s .. j lie in the box spanned by those of s and j: when the cell of j is
-// within r - 1 of c, samples s .. j are free and the walk goes on from j. The jump's length is
-// only a guess (halved until its end is within reach); every step it takes is proven.
+// the same samples and the same result. A free in-grid cell c of clearance r >= 1 has every
+// cell within Chebyshev distance r - 1 free (r = 1: c itself; cells outside the grid count as
+// free anyway). Each coordinate of a sample's cell is monotone in t (a product, a sum or one
+// fused multiply-add, + 0.5 and floor: all monotone; t ascending, checked by the caller), so
+// the cells of samples s .. j lie in the box spanned by those of s and j: when the cell of j
+// is within r - 1 of c, samples s .. j are free and the walk goes on after j. The jump's
+// length is only a guess (one sample back if it misses, then halved); every jump is checked.
 GF_CLONES_FMA bool line_of_sight_clear(const uint8_t* free, const uint8_t* clear, const Grid& g,
                                        const float* a, const float* b, float skip,
                                        const float* t, int64_t n_samples, bool fused) {
   const float ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
   const int64_t dims[3] = {g.nx, g.ny, g.nz};
-  // the sample (p) and its cell (c) of sample s; whether the cell is inside the grid (always
-  // inlined: a lambda of its own would be compiled without this function's target, FMA and
-  // floor becoming library calls)
-  auto sample = [&](int64_t s, float p[3], int64_t c[3]) __attribute__((always_inline)) {
-    bool inside = true;
-    for (int k = 0; k < 3; ++k) {
-      p[k] = fused ? std::fma(t[s], ab[k], a[k]) : t[s] * ab[k] + a[k];
-      c[k] = static_cast<int64_t>(std::floor(p[k] + 0.5f));
-      inside &= c[k] >= 0 && c[k] < dims[k];
-    }
-    return inside;
-  };
   // cells moved per sample along each axis (the guess of a jump; t is near linspace(0, 1, S))
   const float per = n_samples > 1 ? 1.0f / static_cast<float>(n_samples - 1) : 0.0f;
   const float v[3] = {std::fabs(ab[0]) * per, std::fabs(ab[1]) * per, std::fabs(ab[2]) * per};
@@ -846,7 +848,7 @@ GF_CLONES_FMA bool line_of_sight_clear(const uint8_t* free, const uint8_t* clear
   float p[3], pj[3];
   int64_t c[3], cj[3];
   while (s < n_samples) {
-    if (!sample(s, p, c)) {  // outside the grid: free
+    if (!sample_cell(a, ab, t[s], fused, dims, p, c)) {  // outside the grid: free
       ++s;
       continue;
     }
@@ -865,7 +867,7 @@ GF_CLONES_FMA bool line_of_sight_clear(const uint8_t* free, const uint8_t* clear
                          n_samples - 1);
     bool first_try = true;
     while (j > s) {
-      sample(j, pj, cj);
+      sample_cell(a, ab, t[j], fused, dims, pj, cj);
       if (cheb(cj, c) <= reach) break;
       j = first_try ? j - 1 : s + (j - s) / 2;  // a guess one sample too far, else halve
       first_try = false;
@@ -899,11 +901,8 @@ ffi::Error first_hidden_impl(ffi::Buffer<ffi::PRED> free, const ClearBuf* clear,
   const Broadcast t_in(t.dimensions(), 1), n_in(n_test.dimensions(), 0);
   for (const Broadcast* in : {&f_in, &a_in, &tg_in, &sk_in, &t_in, &n_in})
     if (!in->fits(out)) return ffi::Error::InvalidArgument("first_hidden: leading dims differ");
-  if (clear != nullptr) {
-    const auto cdims = clear->dimensions(), fdims = free.dimensions();
-    if (cdims.size() != fdims.size() || !std::equal(cdims.begin(), cdims.end(), fdims.begin()))
-      return ffi::Error::InvalidArgument("first_hidden: clearance must have free's shape");
-  }
+  if (clear != nullptr && !same_dims(*clear, free))
+    return ffi::Error::InvalidArgument("first_hidden: clearance must have free's shape");
   const auto tdims = targets.dimensions();
   const int64_t n_targets = tdims[tdims.size() - 2];
   const int64_t n_samples = t.dimensions()[t.dimensions().size() - 1];
