@@ -23,7 +23,8 @@ Reports, per scenario (9 drones, 5 Hz perception, 30 Hz navigation) and batch si
 * the loop forms at batch 32 (pillars, one device): the studies' while loop over periods
   vmapped, ``rollout_scan`` vmapped and the while loop under ``lax.map`` (`loop_forms`);
 * the floor: the APF + point-mass tick alone with a given Percept, drone-steps per second, at
-  9 drones x 256 scenarios over ``--devices`` devices;
+  9 drones x 256 scenarios over ``--devices`` devices, and the same with the neighbour
+  selection in XLA (``kernels = "xla"``) instead of the native kernel;
 * a study through the CLI, ``goflock run --scenario pillars --runs R --chunk 256`` at its own
   defaults (t_max 90 s, flights ending at arrival): drone-s per wall-s after the first chunk
   (the chunks' own times in summary.json, host work included; drone-s from runs.csv's
@@ -274,11 +275,13 @@ def study_rate(runs: int, chunk: int = 256) -> dict:
 
 
 def floor_rate(
-    scenario: str, batch: int, devices: int, n_ticks: int = 300, rounds: int = 3
-) -> dict:
+    scenario: str, batch: int, devices: int, n_ticks: int = 300, rounds: int = 3,
+    kernels: str = "auto",
+) -> dict:  # fmt: skip
     """Drone-steps per second of the APF + point-mass tick alone, with a fixed Percept (the
-    best of ``rounds`` timed calls: on a shared machine the least disturbed one)."""
-    cfg = config(scenario, 20.0)
+    best of ``rounds`` timed calls: on a shared machine the least disturbed one); ``kernels``
+    the Config's (the neighbour selection native or in XLA)."""
+    cfg = with_settings(config(scenario, 20.0), kernels=kernels)
     params = make_params()
     worlds = scenarios.scenario_batch(scenario, range(batch))
     known = jax.jit(jax.vmap(lambda w: perception.build_known_map(params, cfg, w)))(worlds)
@@ -354,7 +357,10 @@ def main():
     out["loop_forms"] = {"pillars": loop_forms("pillars", 32, a.t_max)}
     print("loop forms", json.dumps(out["loop_forms"], indent=1), flush=True)
     out["floor"] = floor_rate("pillars", 256, a.devices)
-    print(f"floor: {out['floor']['drone_steps_per_second'] / 1e6:.2f} M drone-steps/s", flush=True)
+    xla = floor_rate("pillars", 256, a.devices, kernels="xla")["drone_steps_per_second"]
+    out["floor"]["xla_neighbours_drone_steps_per_second"] = xla
+    print(f"floor: {out['floor']['drone_steps_per_second'] / 1e6:.2f} M drone-steps/s "
+          f"(neighbours in XLA: {xla / 1e6:.2f} M)", flush=True)  # fmt: skip
     best = out["pipeline"].get("pillars", [{}])[-1]
     out["drone_seconds_per_second"] = best.get("drone_seconds_per_second")
     out["floor_drone_seconds_per_second"] = out["floor"]["drone_steps_per_second"] / Config().nav_hz

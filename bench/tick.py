@@ -7,7 +7,8 @@ Reports, on 9-drone pillar scenarios with the Percepts of their start positions:
 
 * the floor (`known.floor_rate`: APF + point mass alone, drone-steps per second, the batch
   sharded over ``--devices`` host devices), and in the same run the same floor with the
-  neighbour selection before this change (``lax.top_k`` per agent) and the ratio;
+  neighbour selection in XLA (``kernels = "xla"``: `apf.flock_neighbours`' argmin rounds)
+  instead of the native kernel, the two alternated twice, and the ratio of the best of each;
 * nanoseconds per drone-tick of the tick as `sim._period` runs it (one device, a quarter of the
   batch, 60 ticks): the law and the dynamics with the zero-std noise draws skipped
   (``noise_draws`` resolved) and made (every draw at std 0, as before), then adding the
@@ -46,33 +47,25 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import known  # noqa: E402
 
-from goflock_jax import apf, contact, perception, registry, scenarios, sim, world  # noqa: E402
+from goflock_jax import contact, perception, registry, scenarios, sim, world  # noqa: E402
 from goflock_jax.dynamics import make_dynamics  # noqa: E402
 from goflock_jax.params import make_params, with_settings  # noqa: E402
 from goflock_jax.physics import default_physics  # noqa: E402
 from goflock_jax.types import replace  # noqa: E402
 
 
-def top_k_neighbours(pos, k):
-    """The neighbour selection before `apf.k_smallest`: lax.top_k of -d² per agent."""
-
-    def one(i):
-        d2 = jnp.sum((pos - pos[i]) ** 2, axis=-1).at[i].set(jnp.inf)
-        return jax.lax.top_k(-jax.lax.stop_gradient(d2), k)[1]
-
-    return jax.vmap(one)(jnp.arange(pos.shape[0]))
-
-
-def floor_with_reference(batch: int, devices: int) -> dict:
-    out = known.floor_rate("pillars", batch, devices)
-    fast = apf.flock_neighbours
-    apf.flock_neighbours = top_k_neighbours
-    try:
-        ref = known.floor_rate("pillars", batch, devices)
-    finally:
-        apf.flock_neighbours = fast
-    out["top_k_drone_steps_per_second"] = ref["drone_steps_per_second"]
-    out["speedup"] = out["drone_steps_per_second"] / ref["drone_steps_per_second"]
+def floor_with_reference(batch: int, devices: int, sittings: int = 2) -> dict:
+    """The floor with the native neighbour selection and with XLA's, alternated ``sittings``
+    times (the best of each: the machine's speed drifts between calls)."""
+    rates = {"auto": [], "xla": []}
+    for _ in range(sittings):
+        for kernels, got in rates.items():
+            got.append(known.floor_rate("pillars", batch, devices, kernels=kernels))
+    out = max(rates["auto"], key=lambda r: r["drone_steps_per_second"])
+    ref = max(r["drone_steps_per_second"] for r in rates["xla"])
+    out["sittings"] = {k: [r["drone_steps_per_second"] for r in v] for k, v in rates.items()}
+    out["xla_neighbours_drone_steps_per_second"] = ref
+    out["speedup"] = out["drone_steps_per_second"] / ref
     return out
 
 
@@ -150,8 +143,8 @@ def main():
     }  # fmt: skip
     out["floor"] = floor_with_reference(a.batch, a.devices)
     f = out["floor"]
-    rate, ref = f["drone_steps_per_second"] / 1e6, f["top_k_drone_steps_per_second"] / 1e6
-    print(f"floor: {rate:.2f} M drone-steps/s (top_k neighbours {ref:.2f} M: "
+    rate, ref = f["drone_steps_per_second"] / 1e6, f["xla_neighbours_drone_steps_per_second"] / 1e6
+    print(f"floor: {rate:.2f} M drone-steps/s (neighbours in XLA {ref:.2f} M: "
           f"{f['speedup']:.2f}x)", flush=True)  # fmt: skip
     out["tick"] = tick_costs(max(a.batch // 4, 1), a.rounds)
     for name, ns in out["tick"]["ns_per_drone_tick"].items():

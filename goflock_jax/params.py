@@ -116,7 +116,8 @@ class Config:
     controller          velocity-command law, one of CONTROLLERS
     perception          where the Percept comes from, one of PERCEPTIONS
     dynamics            drone model, one of DYNAMICS
-    kernels             the planner's loops: native (C++ kernels, CPU only) | xla (pure JAX) |
+    kernels             the planner's loops and the tick's neighbour selection: native (C++
+                        kernels, CPU only) | xla (pure JAX) |
                         auto (native where they load on the CPU backend, else xla); the same
                         numbers either way; a study or tuning run resolves it once
                         (native.resolve, recorded in study.json)

@@ -276,6 +276,10 @@ def test_bad_shapes_raise_before_the_call():
     with pytest.raises(ValueError, match="nearest_sample: points"):
         native.nearest_sample(jnp.zeros((0, 3)), jnp.zeros((2, 8)), jnp.ones(2, bool),
                               jnp.zeros((1, 5)), jnp.ones(1, bool), 1e6)  # fmt: skip
+    with pytest.raises(ValueError, match="flock_neighbours: pos"):
+        native.flock_neighbours(jnp.zeros((9, 2)), 3)
+    with pytest.raises(ValueError, match=r"k = 9 must be an integer in \[0, 9\)"):
+        native.flock_neighbours(jnp.zeros((9, 3)), 9)
 
 
 def test_builds_from_nothing_and_can_be_turned_off(tmp_path):
@@ -606,3 +610,67 @@ def test_nearest_sample_of_a_segment_equals_jax():
     assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(got, want, strict=True))
     hlo = closest("native").lower(worlds, jnp.asarray(a), jnp.asarray(b)).as_text()
     assert "goflock_nearest_sample" in hlo
+
+
+@pytest.mark.parametrize("m, k", [(9, 3), (9, 8), (5, 0), (1, 0), (12, 4)])
+def test_flock_neighbours_equal_jax_and_a_stable_sort(m, k):
+    """The tick's neighbour selection: the native kernel gives apf.flock_neighbours' indices
+    (vmapped, and with leading dims of its own) and NumPy's stable argsort of the squared
+    distances (nearest first, ties to the lower index). Integer grid positions make many
+    exact ties; scaled normal ones none."""
+    from goflock_jax import apf
+
+    rng = np.random.default_rng(m * 10 + k)
+    # Near-ties: agent 0 at the origin, agents 1 and 2 at offsets (a, b, c) and (a, c, b), the
+    # same distance, whose float32 sums (a² + b²) + c² and (a² + c²) + b² often differ, so
+    # only the sum in XLA's order picks as the JAX code does.
+    permuted = (rng.normal(size=(64, m, 3)) * 3 + 20).astype(np.float32)
+    if m >= 3:
+        permuted[:, 0] = 0.0
+        permuted[:, 1] = rng.normal(size=(64, 3)).astype(np.float32)
+        permuted[:, 2] = permuted[:, 1][:, [0, 2, 1]]
+        sq = permuted[:, 1].astype(np.float32) ** 2
+        assert np.any((sq[:, 0] + sq[:, 1]) + sq[:, 2] != (sq[:, 0] + sq[:, 2]) + sq[:, 1])
+    for pos in (
+        rng.integers(-1, 2, size=(64, m, 3)).astype(np.float32),
+        (rng.normal(size=(64, m, 3)) * 3).astype(np.float32),
+        permuted,
+    ):
+        got = np.asarray(jax.jit(jax.vmap(lambda p: native.flock_neighbours(p, k)))(pos))
+        want = np.asarray(jax.jit(jax.vmap(lambda p: apf.flock_neighbours(p, k)))(pos))
+        assert got.shape == (64, m, k) and got.dtype == np.int32
+        np.testing.assert_array_equal(got, want)
+        lead = np.asarray(native.flock_neighbours(pos.reshape(4, 16, m, 3), k))
+        np.testing.assert_array_equal(lead.reshape(64, m, k), want)
+        for b in range(8):
+            for i in range(m):
+                d2 = np.sum((pos[b] - pos[b, i]) ** 2, axis=1)
+                d2[i] = np.inf
+                np.testing.assert_array_equal(got[b, i], np.argsort(d2, kind="stable")[:k])
+
+
+def test_flock_velocities_and_their_gradients_same_with_native_neighbours():
+    """registry.flock_velocities with Config.kernels = "native" (the neighbours by the kernel)
+    and = "xla": the same commands and the same gradient with respect to the positions (the
+    indices carry none)."""
+    from goflock_jax import registry
+    from goflock_jax.params import make_config, make_params
+    from goflock_jax.types import Percept
+
+    rng = np.random.default_rng(7)
+    pos = jnp.asarray(rng.normal(size=(9, 3)) * 2.5, jnp.float32)
+    far = jnp.full((9, 3), 1e3, jnp.float32)
+    percepts = Percept(w1=pos + 3.0, w2=far, w3=far, w4=far, goal_visible=jnp.zeros(9, bool))
+    goal = jnp.array([30.0, 0.0, 1.0])
+    params = make_params()
+
+    def command_sum(p, kernels):
+        cfg = make_config(kernels=kernels)
+        v = registry.flock_velocities(params, "goflock", 3, p, p * 0, percepts, goal, cfg=cfg)
+        return jnp.sum(v * jnp.arange(27.0).reshape(9, 3)), v
+
+    (_, v_nat), g_nat = jax.value_and_grad(command_sum, has_aux=True)(pos, "native")
+    (_, v_xla), g_xla = jax.value_and_grad(command_sum, has_aux=True)(pos, "xla")
+    assert np.array_equal(np.asarray(v_nat), np.asarray(v_xla))
+    assert np.array_equal(np.asarray(g_nat), np.asarray(g_xla))
+    assert np.any(np.asarray(g_nat) != 0)

@@ -65,6 +65,7 @@ TARGETS = {
     "goflock_nearest_voxels": "GoflockNearestVoxels",
     "goflock_rasterize": "GoflockRasterize",
     "goflock_nearest_sample": "GoflockNearestSample",
+    "goflock_flock_neighbours": "GoflockFlockNeighbours",
 }
 # -fno-trapping-math lets conditional float selects vectorise (it changes no value; the
 # contraction of products into FMAs, which would, stays off)
@@ -547,3 +548,19 @@ def nearest_sample(points, box, box_valid, cyl, cyl_valid, far: float):
         vmap_method=_SHARED,
     )
     return call(points, box, box_valid, cyl, cyl_valid, far=np.float32(far), tiny=np.float32(TINY))
+
+
+def flock_neighbours(pos, k: int):
+    """Native twin of ``apf.flock_neighbours`` (the same indices for positions without NaN):
+    int32[..., M, k], row i the k agents nearest agent i of pos f32[..., M, 3] (leading dims a
+    batch), nearest first, ties to the lower index."""
+    (pos,) = _constant(pos)
+    if pos.ndim < 2 or pos.shape[-1] != 3:
+        raise ValueError(f"flock_neighbours: pos must be [..., M, 3], got {pos.shape}")
+    if not (isinstance(k, int) and 0 <= k < pos.shape[-2]):
+        raise ValueError(f"flock_neighbours: k = {k!r} must be an integer in [0, {pos.shape[-2]})")
+    _require()
+    out = jax.ShapeDtypeStruct((*pos.shape[:-1], k), jnp.int32)
+    return jax.ffi.ffi_call("goflock_flock_neighbours", out, vmap_method="broadcast_all")(
+        pos, k=np.int32(k)
+    )

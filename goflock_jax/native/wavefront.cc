@@ -12,6 +12,7 @@
 //   GoflockNearestVoxels      occupancy._nearest_voxels
 //   GoflockRasterize          geometry.rasterize of boxes and cylinders (no FMA: see there)
 //   GoflockNearestSample      the sample of a segment nearest the obstacles (idem)
+//   GoflockFlockNeighbours    apf.flock_neighbours (each agent's k nearest, ties to the lower index)
 //
 // Leading dims of every input are a batch (vmap), each element handled on its own (the path
 // descent and line of sight broadcast inputs that the vmap does not batch: see Broadcast). XLA's CPU
@@ -1258,6 +1259,42 @@ ffi::Error NearestSample(ffi::Buffer<ffi::F32> points, ffi::Buffer<ffi::F32> box
   return ffi::Error::Success();
 }
 
+// apf.flock_neighbours for one flock: d2[i][j] = (dx*dx + dy*dy) + dz*dz with d = pos[j] - pos[i]
+// (XLA's sum over the size-3 axis, no FMA), d2[i][i] = inf, then k rounds of argmin (the first
+// least value, as jnp.argmin for values without NaN) that set the picked entry to inf.
+void flock_neighbours_one(const float* pos, int64_t m, int32_t k, float* d2, int32_t* out) {
+  for (int64_t i = 0; i < m; ++i) {
+    const float* pi = pos + 3 * i;
+    float* row = d2 + m * i;
+    for (int64_t j = 0; j < m; ++j) {
+      const float* pj = pos + 3 * j;
+      const float dx = pj[0] - pi[0], dy = pj[1] - pi[1], dz = pj[2] - pi[2];
+      row[j] = j == i ? kInf : (dx * dx + dy * dy) + dz * dz;
+    }
+    for (int32_t r = 0; r < k; ++r) {
+      int64_t pick = 0;
+      for (int64_t j = 1; j < m; ++j)
+        if (row[j] < row[pick]) pick = j;
+      row[pick] = kInf;
+      out[k * i + r] = static_cast<int32_t>(pick);
+    }
+  }
+}
+
+ffi::Error FlockNeighbours(ffi::Buffer<ffi::F32> pos, int32_t k, ffi::ResultBuffer<ffi::S32> out) {
+  const auto pd = pos.dimensions();
+  const size_t nd = pd.size();
+  if (nd < 2 || pd[nd - 1] != 3) return ffi::Error::InvalidArgument("flock_neighbours: pos [..., M, 3]");
+  const int64_t m = pd[nd - 2];
+  if (k < 0 || k >= m) return ffi::Error::InvalidArgument("flock_neighbours: k not in [0, M)");
+  const int64_t flocks = m > 0 ? static_cast<int64_t>(pos.element_count()) / (3 * m) : 0;
+  thread_local std::vector<float> d2;
+  d2.resize(m * m);
+  for (int64_t f = 0; f < flocks; ++f)
+    flock_neighbours_one(pos.typed_data() + 3 * m * f, m, k, d2.data(), out->typed_data() + k * m * f);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // Each line-of-sight form on its own, for the tests (ctypes, outside XLA): visible[i] = 1 or 0
@@ -1379,3 +1416,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockRasterize, Rasterize,
                                   .Attr<float>("far")
                                   .Attr<float>("tiny")
                                   .Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GoflockFlockNeighbours, FlockNeighbours,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int32_t>("k")
+                                  .Ret<ffi::Buffer<ffi::S32>>());
