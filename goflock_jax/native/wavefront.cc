@@ -12,7 +12,7 @@
 //   GoflockNearestVoxels      occupancy._nearest_voxels
 //   GoflockRasterize          geometry.rasterize of boxes and cylinders (no FMA: see there)
 //   GoflockNearestSample      the sample of a segment nearest the obstacles (idem)
-//   GoflockFlockNeighbours    apf.flock_neighbours (each agent's k nearest, ties to the lower index)
+//   GoflockFlockNeighbours    apf.flock_neighbours (each agent's k nearest, first on ties)
 //
 // Leading dims of every input are a batch (vmap), each element handled on its own (the path
 // descent and line of sight broadcast inputs that the vmap does not batch: see Broadcast). XLA's CPU
@@ -1259,9 +1259,9 @@ ffi::Error NearestSample(ffi::Buffer<ffi::F32> points, ffi::Buffer<ffi::F32> box
   return ffi::Error::Success();
 }
 
-// apf.flock_neighbours for one flock: d2[i][j] = (dx*dx + dy*dy) + dz*dz with d = pos[j] - pos[i]
-// (XLA's sum over the size-3 axis, no FMA), d2[i][i] = inf, then k rounds of argmin (the first
-// least value, as jnp.argmin for values without NaN) that set the picked entry to inf.
+// apf.flock_neighbours for one flock: d2[i][j] = (dx*dx + dy*dy) + dz*dz with d = pos[j] -
+// pos[i] (XLA's sum over the size-3 axis, no FMA), d2[i][i] = inf, then k rounds of argmin (the
+// first least value, as jnp.argmin for values without NaN) that set the picked entry to inf.
 void flock_neighbours_one(const float* pos, int64_t m, int32_t k, float* d2, int32_t* out) {
   for (int64_t i = 0; i < m; ++i) {
     const float* pi = pos + 3 * i;
@@ -1284,14 +1284,16 @@ void flock_neighbours_one(const float* pos, int64_t m, int32_t k, float* d2, int
 ffi::Error FlockNeighbours(ffi::Buffer<ffi::F32> pos, int32_t k, ffi::ResultBuffer<ffi::S32> out) {
   const auto pd = pos.dimensions();
   const size_t nd = pd.size();
-  if (nd < 2 || pd[nd - 1] != 3) return ffi::Error::InvalidArgument("flock_neighbours: pos [..., M, 3]");
+  if (nd < 2 || pd[nd - 1] != 3)
+    return ffi::Error::InvalidArgument("flock_neighbours: pos [..., M, 3]");
   const int64_t m = pd[nd - 2];
   if (k < 0 || k >= m) return ffi::Error::InvalidArgument("flock_neighbours: k not in [0, M)");
   const int64_t flocks = m > 0 ? static_cast<int64_t>(pos.element_count()) / (3 * m) : 0;
   thread_local std::vector<float> d2;
   d2.resize(m * m);
   for (int64_t f = 0; f < flocks; ++f)
-    flock_neighbours_one(pos.typed_data() + 3 * m * f, m, k, d2.data(), out->typed_data() + k * m * f);
+    flock_neighbours_one(pos.typed_data() + 3 * m * f, m, k, d2.data(),
+                         out->typed_data() + k * m * f);
   return ffi::Error::Success();
 }
 
