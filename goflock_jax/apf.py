@@ -34,6 +34,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from goflock_jax import native
 from goflock_jax.numerics import TINY, safe_norm, safe_unit
 from goflock_jax.params import READING_CHOICES, Config
 from goflock_jax.physics import default_physics
@@ -51,9 +52,13 @@ def nearest_neighbours(pos: jax.Array, i: jax.Array, k: int) -> jax.Array:
     return k_smallest(jnp.where(jnp.arange(pos.shape[0]) == i, jnp.inf, d2), k)
 
 
-def flock_neighbours(pos: jax.Array, k: int) -> jax.Array:
+def flock_neighbours(pos: jax.Array, k: int, kernels: str = "xla") -> jax.Array:
     """int32[M,k], row i `nearest_neighbours` (pos, i, k) for every agent of pos f32[M,3]: one
-    pairwise table instead of one gather of p_i per agent."""
+    pairwise table instead of one gather of p_i per agent. ``kernels`` (`Config.kernels`):
+    "native" / "auto" select by the C++ kernel where it runs (`native.flock_neighbours`, the
+    same indices), "xla" (default) by the argmin rounds below."""
+    if native.use_native(kernels):
+        return native.flock_neighbours(pos, k)
     d2 = jnp.sum((pos[None, :, :] - pos[:, None, :]) ** 2, axis=-1)
     return k_smallest(jnp.where(jnp.eye(pos.shape[0], dtype=bool), jnp.inf, d2), k)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from goflock_jax import apf, controllers, native, vasarhelyi
+from goflock_jax import apf, controllers, vasarhelyi
 from goflock_jax.types import Params, Percept
 
 CONTROLLER_FUNCTIONS = {
@@ -43,8 +43,5 @@ def flock_velocities(
     if pos.ndim == 3:
         nbrs = jax.vmap(lambda i, p: apf.nearest_neighbours(p, i, n_neighbours))(agents, pos)
         return jax.vmap(one)(agents, pos, vel, nbrs)
-    if native.use_native("auto" if cfg is None else cfg.kernels):
-        nbrs = native.flock_neighbours(pos, n_neighbours)
-    else:
-        nbrs = apf.flock_neighbours(pos, n_neighbours)
+    nbrs = apf.flock_neighbours(pos, n_neighbours, "auto" if cfg is None else cfg.kernels)
     return jax.vmap(lambda i, n: one(i, pos, vel, n))(agents, nbrs)
