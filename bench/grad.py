@@ -9,6 +9,10 @@ XLA temporary memory of the compiled call.
     PYTHONPATH=$PWD python bench/grad.py --horizon 10 --directions 2 --json docs/tuned/grad.json
     python bench/grad.py --table docs/tuned/grad.json     # the markdown table of docs/tuning.md
 
+A large batch runs in ``--chunk`` scenarios per call (one compile; the batch means combined in
+float64), so that the reference's standard error, which falls as 1/√scenarios, can resolve a
+small derivative: e.g. ``--scenarios 4096 --chunk 128``.
+
 Estimators (tune_estimators.Estimator): pathwise, clipped, trimmed (one vmapped per-scenario
 gradient call), truncated (last --truncate s), smoothed-orth-R (R random orthogonal direction sets,
 antithetic, common random numbers; R = 1 and 2 and --directions from one call: the R = 1
@@ -28,6 +32,7 @@ import json
 import platform
 import subprocess
 import time
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -49,15 +54,31 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def timed(fn, *args):
-    """(compiled call's output, seconds of one run after compiling, XLA temp bytes). One run
-    only: compiling is done by ``compile()``, and a batch of 10 s rollouts is long enough
-    that the first call's overheads do not matter."""
-    compiled = jax.jit(fn).lower(*args).compile()
+def timed(fn, chunks, *args):
+    """fn(*args, batch) on every chunk of scenarios, compiled once on the first: (the chunks'
+    outputs as NumPy trees, seconds of the calls after compiling summed, XLA temp bytes of one
+    call). A batch of 10 s rollouts is long enough that a call's overheads do not matter."""
+    compiled = jax.jit(fn).lower(*args, chunks[0]).compile()
     stats = compiled.memory_analysis()
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    return out, time.perf_counter() - t0, int(stats.temp_size_in_bytes) if stats else None
+    outs, seconds = [], 0.0
+    for batch in chunks:
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args, batch))
+        seconds += time.perf_counter() - t0
+        outs.append(jax.tree_util.tree_map(np.asarray, out))
+    return outs, seconds, int(stats.temp_size_in_bytes) if stats else None
+
+
+def chunk_mean(outs) -> np.ndarray:
+    """The batch mean from the chunks' means (equal chunks; float64)."""
+    return np.mean(np.asarray(outs, np.float64), axis=0)
+
+
+def scenario_chunks(base, cfg, n: int, chunk: int, seed: int) -> list:
+    """Pillars runs 0..n-1 of ``seed`` with their known maps, as ScenarioSets of ``chunk``."""
+    batch = tune.build_scenarios(base, cfg, "pillars", n, seed)
+    jax.block_until_ready(batch.maps)
+    return [batch.take(np.arange(start, start + chunk)) for start in range(0, n, chunk)]
 
 
 RESOLVED_SE = 2.0  # a derivative is resolved by the batch when |FD| >= 2 standard errors
@@ -124,6 +145,8 @@ def markdown_table(result: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=16)
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="scenarios per call (divides --scenarios; 0: all)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=3000, help="scenario seed (not a tuning seed)")
     ap.add_argument("--horizon", type=float, default=tune.TuneSettings.t_max)
     ap.add_argument("--temperature", type=float, default=tune.TuneSettings.temperature)
@@ -154,6 +177,9 @@ def main(argv=None) -> int:
         return 0
     if not args.json:
         ap.error("--json FILE (or --table FILE) is required")
+    chunk = args.chunk or args.scenarios
+    if args.scenarios < 1 or chunk < 1 or args.scenarios % chunk:
+        ap.error(f"--chunk {args.chunk} must divide --scenarios {args.scenarios} (>= 1)")
     use_all_cores()
 
     tuned = tuple(n.strip() for n in args.tune.split(","))
@@ -166,97 +192,91 @@ def main(argv=None) -> int:
     cfg = tune.tuning_config(settings)
     obj, space, base = settings.objective, tune_objective.GainSpace(tuned), make_params()
     t0 = time.perf_counter()
-    batch = tune.build_scenarios(base, cfg, "pillars", args.scenarios, args.seed)
-    jax.block_until_ready(batch.maps)
+    chunks = scenario_chunks(base, cfg, args.scenarios, chunk, args.seed)
     setup_s = time.perf_counter() - t0
     z0 = space.from_params(base)
     n = len(tuned)
     steps = [float(h) for h in args.steps.split(",")]
 
-    def population(zs):
-        return tune_objective.population_objective(zs, base, batch, cfg, obj, space)
+    def population(zs, batch):
+        return tune_objective.population_objective(zs, base, batch, cfg, obj, space).total
 
-    def per_scenario(zs):
-        """LossTerms (leaves f32[P, B]): every candidate on every scenario (while form)."""
+    def per_scenario(zs, batch):
+        """f32[P, B]: every candidate's objective on every scenario (while form)."""
 
         def member(z):
             params = space.to_params(z, base)
             return tune_objective.scenario_losses(
                 params, cfg, obj, batch.worlds, batch.keys, batch.maps, "while", batch.physics
-            )
+            ).total
 
         return jax.vmap(member)(zs)
 
+    def path_grads(z, batch, truncate_s=None):
+        terms, g = tune_estimators.per_scenario_grads(z, base, batch, cfg, obj, space, truncate_s)
+        return terms.total, g
+
     # forward: one batch at z0 (the cost unit), while form as the tuner's zeroth-order calls
-    fwd, t_fwd, m_fwd = timed(population, z0[None])
-    loss0 = float(fwd.total[0])
+    fwd, t_fwd, m_fwd = timed(population, chunks, z0[None])
+    loss0 = float(chunk_mean(fwd)[0])
     # central differences of the same batch-mean loss, every gain and step in one call
     eye = np.eye(n, dtype=np.float32)
     fd_z = np.concatenate([np.concatenate([z0 + h * eye, z0 - h * eye]) for h in steps])
-    fd_terms, t_fd, m_fd = timed(per_scenario, jnp.asarray(fd_z))
-    tot = np.asarray(fd_terms.total, np.float64).reshape(len(steps), 2, n, -1)  # [h, ±, gain, B]
+    fd_totals, t_fd, m_fd = timed(per_scenario, chunks, jnp.asarray(fd_z))
+    tot = np.concatenate(fd_totals, axis=1, dtype=np.float64).reshape(len(steps), 2, n, -1)
     fd_b = {h: (tot[k, 0] - tot[k, 1]) / (2 * h) for k, h in enumerate(steps)}  # [gain, B]
     fd = {h: fd_b[h].mean(axis=1) for h in steps}
 
     est, cost, mem = {}, {}, {}
     # pathwise family from one per-scenario gradient call
-    (terms_s, grads), t_path, m_path = timed(
-        lambda z: tune_estimators.per_scenario_grads(z, base, batch, cfg, obj, space), z0
-    )
-    grads = np.asarray(grads)
+    path, t_path, m_path = timed(path_grads, chunks, z0)
+    grads = np.concatenate([g for _, g in path])
     for name in ("pathwise", "clipped", "trimmed"):
         est[name] = np.asarray(tune_estimators.combine_pathwise(jnp.asarray(grads), name))
         cost[name], mem[name] = t_path / t_fwd, m_path
-    scan_loss = float(np.mean(terms_s.total))
-    (_, g_tr), t_tr, m_tr = timed(
-        lambda z: tune_estimators.per_scenario_grads(
-            z, base, batch, cfg, obj, space, args.truncate
-        ),
-        z0,
-    )
-    est["truncated"] = np.asarray(jnp.mean(g_tr, axis=0))
+    scan_loss = float(np.mean(np.concatenate([t for t, _ in path])))
+    trunc, t_tr, m_tr = timed(partial(path_grads, truncate_s=args.truncate), chunks, z0)
+    est["truncated"] = np.concatenate([g for _, g in trunc]).mean(axis=0)
     cost["truncated"], mem["truncated"] = t_tr / t_fwd, m_tr
 
     # smoothed, orthogonal sets: one call with every set, the estimates of the first R sets
     sig, big_r = args.sigma, args.directions
     u = tune_estimators.smoothing_directions(jax.random.PRNGKey(1), n, big_r)
-    zs = jnp.concatenate([z0[None], z0 + sig * u, z0 - sig * u])
-    sm_terms, t_sm, m_sm = timed(population, zs)
     j = u.shape[0]
-    up, down = np.asarray(sm_terms.total[1 : 1 + j]), np.asarray(sm_terms.total[1 + j :])
-    per_set = [
-        np.asarray(tune_estimators.smoothed_from_losses(
-            u[r * n : (r + 1) * n], up[r * n : (r + 1) * n], down[r * n : (r + 1) * n], sig
-        ))
-        for r in range(big_r)
-    ]  # fmt: skip
-    t_member = t_sm / zs.shape[0]
+
+    def smoothed_sets(sigma):
+        """(the R sets' estimates at σ, seconds per candidate, temp bytes): one call."""
+        zs = jnp.concatenate([z0[None], z0 + sigma * u, z0 - sigma * u])
+        outs, t, m = timed(population, chunks, zs)
+        total = chunk_mean(outs)
+        up, down = total[1 : 1 + j], total[1 + j :]
+        sets = [
+            np.asarray(tune_estimators.smoothed_from_losses(
+                u[r * n : (r + 1) * n], up[r * n : (r + 1) * n], down[r * n : (r + 1) * n], sigma
+            ))
+            for r in range(big_r)
+        ]  # fmt: skip
+        return sets, t / zs.shape[0], m
+
+    per_set, t_member, m_sm = smoothed_sets(sig)
     for r in sorted({1, 2, big_r}):
         if r <= big_r:
             est[f"smoothed-orth-{r}"] = np.mean(per_set[:r], axis=0)
             cost[f"smoothed-orth-{r}"] = (2 * n * r + 1) * t_member / t_fwd
             mem[f"smoothed-orth-{r}"] = m_sm
     for sig_x in args.extra_sigma:  # the same directions at another σ
-        zx = jnp.concatenate([z0[None], z0 + sig_x * u, z0 - sig_x * u])
-        x_terms, t_x, m_x = timed(population, zx)
-        up_x, down_x = np.asarray(x_terms.total[1 : 1 + j]), np.asarray(x_terms.total[1 + j :])
-        sets_x = [
-            np.asarray(tune_estimators.smoothed_from_losses(
-                u[r * n : (r + 1) * n], up_x[r * n : (r + 1) * n], down_x[r * n : (r + 1) * n],
-                sig_x,
-            ))
-            for r in range(big_r)
-        ]  # fmt: skip
+        sets_x, t_x, m_x = smoothed_sets(sig_x)
         for r in sorted({1, big_r}):
             name = f"smoothed-orth-{r}-sigma{sig_x:g}"
             est[name] = np.mean(sets_x[:r], axis=0)
-            cost[name] = (2 * n * r + 1) * (t_x / zx.shape[0]) / t_fwd
+            cost[name] = (2 * n * r + 1) * t_x / t_fwd
             mem[name] = m_x
     # smoothed, i.i.d. Gaussian antithetic pairs
     eps = jax.random.normal(jax.random.PRNGKey(2), (args.pairs, n))
     zg = jnp.concatenate([z0[None], z0 + sig * eps, z0 - sig * eps])
-    g_terms, t_g, m_g = timed(population, zg)
-    gp, gm = g_terms.total[1 : 1 + args.pairs], g_terms.total[1 + args.pairs :]
+    g_outs, t_g, m_g = timed(population, chunks, zg)
+    g_total = chunk_mean(g_outs)
+    gp, gm = g_total[1 : 1 + args.pairs], g_total[1 + args.pairs :]
     est["smoothed-gauss"] = np.asarray(tune_estimators.smoothed_from_losses(eps, gp, gm, sig))
     cost["smoothed-gauss"], mem["smoothed-gauss"] = t_g / t_fwd, m_g
     hyb = tune_estimators.Estimator("hybrid", fd_step=args.fd_step)
@@ -265,12 +285,13 @@ def main(argv=None) -> int:
     cost["hybrid"], mem["hybrid"] = cost["trimmed"], m_path
     if idx:
         fd_hyb, t_hyb, m_hyb = timed(
-            lambda z: tune_estimators.central_differences(
+            lambda z, batch: tune_estimators.central_differences(
                 z, idx, args.fd_step, base, batch, cfg, obj, space
             ),
+            chunks,
             z0,
         )
-        est["hybrid"][idx] = np.asarray(fd_hyb)
+        est["hybrid"][idx] = chunk_mean(fd_hyb)
         cost["hybrid"] += t_hyb / t_fwd
         mem["hybrid"] = max(m_path or 0, m_hyb or 0)
     est["mixed"] = np.asarray(
@@ -328,7 +349,7 @@ def main(argv=None) -> int:
     }  # fmt: skip
     out = {
         "setting": {
-            "scenario": "pillars", "scenarios": args.scenarios, "seed": args.seed,
+            "scenario": "pillars", "scenarios": args.scenarios, "chunk": chunk, "seed": args.seed,
             "agents": 9, "horizon_s": args.horizon, "temperature": args.temperature,
             "tuned": list(tuned), "fd_steps": steps, "reference_step": ref_h, "sigma": sig,
             "tolerance": args.tolerance, "truncate_s": args.truncate, "pairs": args.pairs,

@@ -403,7 +403,7 @@ def test_flight_comparison_uses_wilson_intervals_and_counts(tmp_path):
     assert out["good"]["beats_baseline"]["all"]
 
 
-def test_bench_agreement_tests_unresolved_gains_within_their_standard_error():
+def _bench_grad():
     import importlib.util
     from pathlib import Path
 
@@ -411,6 +411,21 @@ def test_bench_agreement_tests_unresolved_gains_within_their_standard_error():
     spec = importlib.util.spec_from_file_location("bench_grad", path)
     grad = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(grad)
+    return grad
+
+
+def test_bench_grad_chunks_must_divide_the_scenarios(capsys):
+    grad = _bench_grad()
+    with pytest.raises(SystemExit):
+        grad.main(["--scenarios", "10", "--chunk", "4", "--json", "unused.json"])
+    assert "--chunk 4 must divide --scenarios 10" in capsys.readouterr().err
+    # the chunks' means combine to the batch mean (equal chunks), in float64
+    chunks = [np.float32([1.0, 2.0]), np.float32([4.0, 8.0])]
+    np.testing.assert_array_equal(grad.chunk_mean(chunks), [2.5, 5.0])
+
+
+def test_bench_agreement_tests_unresolved_gains_within_their_standard_error():
+    grad = _bench_grad()
 
     def entry(estimate, fd):
         rel = abs(estimate - fd) / abs(fd)
