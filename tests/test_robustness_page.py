@@ -129,6 +129,21 @@ def test_folders_of_different_controllers_merge(tmp_path, sweep_path):
     assert "3 to 5 runs per point" in text
 
 
+def test_the_page_names_what_no_folder_has_flown(tmp_path, sweep_path):
+    fake_results(tmp_path / "a", sweep_path, 4, "goflock,baseline", cells=NOISE)
+    text, data = page_of(tmp_path, sweep_path, tmp_path / "a")
+    assert data["not_flown"] == {"cells": ["pillars/comm_delay"],
+                                 "controllers": {NOISE: ["olfati-saber"]}}  # fmt: skip
+    assert ("**Not flown yet** (the sweep file has them): the cells pillars/comm_delay; "
+            f"olfati-saber in {NOISE}.") in text  # fmt: skip
+    # a second folder with the missing controller and cell: nothing left to name
+    fake_results(tmp_path / "b", sweep_path, 4, "olfati-saber")
+    fake_results(tmp_path / "c", sweep_path, 4, "goflock,baseline", cells="pillars/comm_delay")
+    text, data = page_of(tmp_path, sweep_path, *(tmp_path / x for x in "abc"))
+    assert data["not_flown"] == {"cells": [], "controllers": {}}
+    assert "Not flown yet" not in text
+
+
 def test_a_point_in_two_folders_takes_each_run_once(tmp_path, sweep_path):
     """A's goflock runs 0-2, C's 0-5 of the same study (C also flew a value A did not): the
     point holds runs 0-5 once each."""

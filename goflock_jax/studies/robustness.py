@@ -136,7 +136,9 @@ def collect(results, sweep_path: Path) -> dict:
     runs: dict[str, dict] = {}  # point key -> {run id: (success, CS, AV)}
     owner: dict[str, tuple] = {}  # point key -> (the cell folder first holding it, _comparable)
     rows: dict[str, dict] = {}  # the cells table: label -> a cell's settings and point keys
-    for key in _cells(sweep_path):
+    flown_controllers: dict[str, set] = {}  # cell key -> the controllers any folder flew
+    specs = _cells(sweep_path)
+    for key in specs:
         for results_folder in folders:
             folder = results_folder / key
             if not (folder / "study.json").exists():
@@ -167,6 +169,7 @@ def collect(results, sweep_path: Path) -> dict:
             row = rows.setdefault(label, {"key": key, "settings": settings, "points": []})
             data["worlds"] += [world] if world not in data["worlds"] else []
             data["controllers"] += [c for c in study["controllers"] if c not in data["controllers"]]
+            flown_controllers.setdefault(key, set()).update(study["controllers"])
             known = data["factors"].setdefault(factor, [])
             data["factors"][factor] = sorted(set(known) | set(values))
             cols = read_runs(folder / "runs.csv")
@@ -191,6 +194,14 @@ def collect(results, sweep_path: Path) -> dict:
         counts = sorted({data["points"][p]["n"] for p in row["points"]})
         text = counts[0] if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
         data["cells"][label] = {**row["settings"], "runs": text}
+    # what the sweep file asks for that no folder has flown (the page says so)
+    data["not_flown"] = {
+        "cells": [k for k in specs if k not in flown_controllers],
+        "controllers": {
+            k: missing for k, flown in flown_controllers.items()
+            if (missing := [c for c in specs[k].get("controllers", []) if c not in flown])
+        },
+    }  # fmt: skip
     return data
 
 
@@ -317,6 +328,21 @@ def _records_text(records: list[dict]) -> str:
     )
 
 
+def _not_flown_text(not_flown: dict) -> list[str]:
+    """The page's lines on the sweep file's cells and controllers that no folder has flown."""
+    parts = []
+    if not_flown.get("cells"):
+        parts.append("the cells " + ", ".join(not_flown["cells"]))
+    by_missing: dict[tuple, list] = {}
+    for key, missing in (not_flown.get("controllers") or {}).items():
+        by_missing.setdefault(tuple(missing), []).append(key)
+    for missing, keys in by_missing.items():
+        parts.append(", ".join(LABEL.get(c, c) for c in missing) + " in " + ", ".join(keys))
+    if not parts:
+        return []
+    return ["**Not flown yet** (the sweep file has them): " + "; ".join(parts) + ".", ""]
+
+
 def build(data: dict, figures: str) -> str:
     """The page's Markdown from DATA; ``figures`` is the figures' folder relative to it."""
     runs = _runs_text(data)
@@ -355,6 +381,7 @@ def build(data: dict, figures: str) -> str:
             "above): they test this page's generator and are not the study's results.** "
             + lines[-2]
         )
+    lines += _not_flown_text(data.get("not_flown") or {})
     lines += [
         "| cell | world | factor | perception | collision response | t_max (s) | φmax (m/s) "
         "| drones | runs per point |",
